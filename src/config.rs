@@ -1,0 +1,1 @@
+//! Daemon configuration (TOML): rig, plots, schedule, capture, pipeline, mqtt, storage.

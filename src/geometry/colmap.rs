@@ -1,0 +1,1 @@
+//! COLMAP model I/O (text and binary).

@@ -1,0 +1,1 @@
+//! nerfstudio transforms.json I/O.

@@ -1,0 +1,10 @@
+//! wheat3dgs: the pipeline library behind the `wheatd` edge daemon.
+//!
+//! See `ARCHITECTURE.md` for the map. Each module owns one stage and its types; the binary
+//! (`src/main.rs`) is a thin clap layer over these modules.
+
+pub mod config;
+pub mod geometry;
+pub mod sim;
+pub mod splat;
+pub mod store;

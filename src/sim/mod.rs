@@ -1,0 +1,1 @@
+//! Procedural wheat plot simulator with exact ground truth.

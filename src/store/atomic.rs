@@ -1,0 +1,1 @@
+//! Atomic file writes: temp file in the same folder, fsync, rename.
