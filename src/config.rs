@@ -1,1 +1,581 @@
 //! Daemon configuration (TOML): rig, plots, schedule, capture, pipeline, mqtt, storage.
+//!
+//! Owns the schema of `config/*.toml` and its validation. Parsing rejects unknown keys and names
+//! the key path of the first syntax or type error (`rig.cameras[3].intrinsics.fx: invalid type`);
+//! [`Config::validate`] then lists every semantic problem, one per key path. `wheatd check-config`
+//! prints those lines and exits 2.
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+use wheat3dgs_hal::{MockCameraFaults, MockRigConfig, PixelFormat};
+
+use crate::geometry::{Intrinsics, Pose};
+use crate::store::plot::{Bounds, PlotInfo, RowInfo};
+
+/// One problem in a config file, tied to the key path it concerns.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ConfigIssue {
+    /// Dotted key path, e.g. `rig.cameras[2].intrinsics.fx` (empty for whole-file problems).
+    pub path: String,
+    pub message: String,
+}
+
+impl fmt::Display for ConfigIssue {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        if self.path.is_empty() {
+            write!(f, "{}", self.message)
+        } else {
+            write!(f, "{}: {}", self.path, self.message)
+        }
+    }
+}
+
+/// Why a config could not be used: every issue found, each naming its key path.
+#[derive(Debug, thiserror::Error)]
+pub struct ConfigError {
+    pub file: PathBuf,
+    pub issues: Vec<ConfigIssue>,
+}
+
+impl fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let n = self.issues.len();
+        write!(f, "{}: {} error{}", self.file.display(), n, if n == 1 { "" } else { "s" })?;
+        for i in &self.issues {
+            write!(f, "; {i}")?;
+        }
+        Ok(())
+    }
+}
+
+/// The whole daemon configuration.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    pub rig: RigConfig,
+    #[serde(default)]
+    pub plots: Vec<PlotConfig>,
+    pub schedule: ScheduleConfig,
+    #[serde(default)]
+    pub capture: CaptureConfig,
+    #[serde(default)]
+    pub pipeline: PipelineConfig,
+    #[serde(default)]
+    pub mqtt: MqttConfig,
+    pub storage: StorageConfig,
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RigConfig {
+    /// Rig id; part of the MQTT prefix `wheat3dgs/<id>`.
+    pub id: String,
+    pub cameras: Vec<CameraConfig>,
+    pub motion: MotionConfig,
+}
+
+/// Camera backends that exist in this build.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CameraBackend {
+    /// Simulated camera; frames come from the simulator. Faults from `faults`.
+    Mock,
+    /// Serves the frames of a dataset folder (`replay_dir`).
+    Replay,
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraConfig {
+    /// Camera number on the rig head, 1-based; views are named `p<position>_c<number>`.
+    pub number: u32,
+    pub backend: CameraBackend,
+    pub serial: String,
+    #[serde(default)]
+    pub model: Option<String>,
+    pub intrinsics: Intrinsics,
+    /// Pose of the camera in the rig frame (rig-to-camera, COLMAP convention).
+    pub pose: PoseConfig,
+    /// Fault injection, `mock` backend only.
+    #[serde(default)]
+    pub faults: Option<MockCameraFaults>,
+    /// Dataset folder to serve, `replay` backend only.
+    #[serde(default)]
+    pub replay_dir: Option<PathBuf>,
+}
+
+/// A rigid transform as a unit quaternion `(w, x, y, z)` and a translation in metres.
+#[derive(Clone, Copy, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PoseConfig {
+    pub rotation_wxyz: [f64; 4],
+    pub translation: [f64; 3],
+}
+
+impl PoseConfig {
+    pub fn to_pose(&self) -> Pose {
+        Pose::from_quaternion_wxyz(self.rotation_wxyz, self.translation.into())
+    }
+
+    pub fn from_pose(p: &Pose) -> Self {
+        Self { rotation_wxyz: p.quaternion_wxyz(), translation: p.translation.into() }
+    }
+}
+
+/// Rig motion backends that exist in this build.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum MotionBackend {
+    /// Simulated rig motion with fault injection from `faults`.
+    Mock,
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MotionConfig {
+    pub backend: MotionBackend,
+    /// Arrival tolerance, metres.
+    #[serde(default = "default_tolerance_m")]
+    pub tolerance_m: f64,
+    /// Give up on a move after this many seconds.
+    #[serde(default = "default_move_timeout_s")]
+    pub timeout_s: f64,
+    /// Wait after arrival before triggering, milliseconds.
+    #[serde(default = "default_settle_ms")]
+    pub settle_ms: u64,
+    /// Behaviour and faults of the simulated motion, `mock` backend only.
+    #[serde(default)]
+    pub mock: Option<MockRigConfig>,
+}
+
+fn default_tolerance_m() -> f64 {
+    0.01
+}
+fn default_move_timeout_s() -> f64 {
+    120.0
+}
+fn default_settle_ms() -> u64 {
+    500
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlotConfig {
+    pub id: String,
+    pub bounds: Bounds,
+    pub rows: Vec<RowInfo>,
+    /// The three rig positions (rig origin in the plot frame, metres), visited in order.
+    pub positions: Vec<[f64; 3]>,
+}
+
+impl PlotConfig {
+    pub fn plot_info(&self) -> PlotInfo {
+        PlotInfo { plot_id: self.id.clone(), bounds: self.bounds, rows: self.rows.clone() }
+    }
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScheduleConfig {
+    /// Five-field cron expression (minute hour day-of-month month day-of-week) of scan starts.
+    pub cron: String,
+    /// IANA time zone name the cron expression is read in, e.g. `Europe/Zurich`.
+    pub timezone: String,
+    /// Local time `HH:MM` at which the night window closes; no scan starts after it.
+    pub window_end: String,
+    /// Run a scan missed while powered off when the daemon starts inside the window.
+    #[serde(default = "yes")]
+    pub catch_up: bool,
+}
+
+fn yes() -> bool {
+    true
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CaptureConfig {
+    pub exposure_us: f64,
+    pub gain_db: f64,
+    /// `rgb8` or `mono8`.
+    pub pixel_format: PixelFormat,
+    /// Per-frame grab timeout, milliseconds.
+    pub timeout_ms: u64,
+    /// Re-trigger attempts for a camera that timed out.
+    pub retries: u32,
+}
+
+impl CaptureConfig {
+    /// The settings every camera is configured with before a capture.
+    pub fn camera_config(&self) -> wheat3dgs_hal::CameraConfig {
+        wheat3dgs_hal::CameraConfig {
+            exposure_us: self.exposure_us,
+            gain_db: self.gain_db,
+            pixel_format: self.pixel_format,
+            roi: None,
+        }
+    }
+}
+
+impl Default for CaptureConfig {
+    fn default() -> Self {
+        Self { exposure_us: 2000.0, gain_db: 0.0, pixel_format: PixelFormat::Rgb8, timeout_ms: 2000, retries: 2 }
+    }
+}
+
+/// Splat training backend.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SplatBackend {
+    Vulkan,
+    Cpu,
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PipelineConfig {
+    pub splat_backend: SplatBackend,
+    pub steps: u32,
+    /// Hard cap on the number of Gaussians (edge memory budget); 0 = the reference's adaptive rule.
+    pub max_gaussians: u32,
+    /// Images are downscaled by this factor before training (1 = full resolution).
+    pub downscale: u32,
+    pub seed: u64,
+}
+
+impl Default for PipelineConfig {
+    fn default() -> Self {
+        Self { splat_backend: SplatBackend::Vulkan, steps: 7000, max_gaussians: 0, downscale: 1, seed: 0 }
+    }
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MqttConfig {
+    /// Broker URL, `mqtt://host:port`.
+    pub url: String,
+    /// Topic prefix; `<rig_id>` is replaced by the rig id.
+    pub prefix: String,
+    pub client_id: String,
+    pub keepalive_s: u64,
+}
+
+impl Default for MqttConfig {
+    fn default() -> Self {
+        Self {
+            url: "mqtt://127.0.0.1:1883".into(),
+            prefix: "wheat3dgs/<rig_id>".into(),
+            client_id: "wheatd".into(),
+            keepalive_s: 30,
+        }
+    }
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StorageConfig {
+    /// Root folder for scans, results and state.
+    pub root: PathBuf,
+    /// Refuse to start a scan with less free space than this, GiB.
+    #[serde(default = "default_min_free_gb")]
+    pub min_free_gb: f64,
+    /// Keep raw images of this many nights (results are kept forever).
+    #[serde(default = "default_keep_nights")]
+    pub keep_nights: u32,
+}
+
+fn default_min_free_gb() -> f64 {
+    5.0
+}
+fn default_keep_nights() -> u32 {
+    14
+}
+
+impl Config {
+    /// Reads and fully validates a config file.
+    pub fn load(path: &Path) -> Result<Config, ConfigError> {
+        let err = |issues| ConfigError { file: path.to_path_buf(), issues };
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| err(vec![ConfigIssue { path: String::new(), message: format!("cannot read: {e}") }]))?;
+        let cfg = Self::parse(&text).map_err(|i| err(vec![i]))?;
+        let issues = cfg.validate();
+        if issues.is_empty() {
+            Ok(cfg)
+        } else {
+            Err(err(issues))
+        }
+    }
+
+    /// Parses TOML text; the error names the key path and the line.
+    pub fn parse(text: &str) -> Result<Config, ConfigIssue> {
+        let de = toml::Deserializer::new(text);
+        serde_path_to_error::deserialize(de).map_err(|e| {
+            let path = e.path().to_string();
+            let inner = e.into_inner();
+            let line = inner.span().map(|s| text[..s.start.min(text.len())].lines().count().max(1));
+            let mut message = inner.message().trim().replace('\n', " ");
+            if let Some(l) = line {
+                message = format!("{message} (line {l})");
+            }
+            ConfigIssue { path: if path == "." { String::new() } else { path }, message }
+        })
+    }
+
+    /// Every semantic problem, one per key path. Empty means the config is usable.
+    pub fn validate(&self) -> Vec<ConfigIssue> {
+        let mut v = Vec::new();
+        let mut push = |path: String, message: String| v.push(ConfigIssue { path, message });
+
+        if self.rig.id.is_empty() || !self.rig.id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
+            push("rig.id".into(), format!("must be non-empty letters, digits, '-' or '_', found {:?}", self.rig.id));
+        }
+        if self.rig.cameras.is_empty() {
+            push("rig.cameras".into(), "at least one camera is required".into());
+        }
+        for (i, c) in self.rig.cameras.iter().enumerate() {
+            let p = format!("rig.cameras[{i}]");
+            if c.number == 0 {
+                push(format!("{p}.number"), "camera numbers start at 1".into());
+            }
+            if let Some(j) = self.rig.cameras[..i].iter().position(|o| o.number == c.number) {
+                push(format!("{p}.number"), format!("camera number {} already used by rig.cameras[{j}]", c.number));
+            }
+            if let Some(j) = self.rig.cameras[..i].iter().position(|o| o.serial == c.serial) {
+                push(format!("{p}.serial"), format!("serial {:?} already used by rig.cameras[{j}]", c.serial));
+            }
+            validate_intrinsics(&format!("{p}.intrinsics"), &c.intrinsics, &mut push);
+            let q = c.pose.rotation_wxyz;
+            let qn = q.iter().map(|x| x * x).sum::<f64>().sqrt();
+            if !(qn - 1.0).abs().lt(&1e-3) {
+                push(format!("{p}.pose.rotation_wxyz"), format!("must be a unit quaternion, norm is {qn}"));
+            }
+            if c.pose.translation.iter().any(|x| !x.is_finite()) {
+                push(format!("{p}.pose.translation"), "must be finite".into());
+            }
+            match c.backend {
+                CameraBackend::Mock => {
+                    if c.replay_dir.is_some() {
+                        push(format!("{p}.replay_dir"), "only for backend \"replay\"".into());
+                    }
+                    if let Some(f) = &c.faults {
+                        for i in f.validate() {
+                            push(format!("{p}.faults.{}", i.key), i.message);
+                        }
+                    }
+                }
+                CameraBackend::Replay => {
+                    if c.faults.is_some() {
+                        push(format!("{p}.faults"), "only for backend \"mock\"".into());
+                    }
+                    match &c.replay_dir {
+                        None => push(format!("{p}.replay_dir"), "required for backend \"replay\"".into()),
+                        Some(d) if !d.join("images").is_dir() => push(
+                            format!("{p}.replay_dir"),
+                            format!("{} has no images/ folder", d.display()),
+                        ),
+                        Some(_) => {}
+                    }
+                }
+            }
+        }
+        let m = &self.rig.motion;
+        if !(m.tolerance_m > 0.0 && m.tolerance_m.is_finite()) {
+            push("rig.motion.tolerance_m".into(), format!("must be > 0, found {}", m.tolerance_m));
+        }
+        if !(m.timeout_s > 0.0 && m.timeout_s.is_finite()) {
+            push("rig.motion.timeout_s".into(), format!("must be > 0, found {}", m.timeout_s));
+        }
+        if let Some(f) = &m.mock {
+            for i in f.validate() {
+                push(format!("rig.motion.mock.{}", i.key), i.message);
+            }
+        }
+
+        if self.plots.is_empty() {
+            push("plots".into(), "at least one [[plots]] entry is required".into());
+        }
+        for (i, pl) in self.plots.iter().enumerate() {
+            let p = format!("plots[{i}]");
+            if pl.id.is_empty() || !pl.id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
+                push(format!("{p}.id"), format!("must be non-empty letters, digits, '-' or '_', found {:?}", pl.id));
+            }
+            if let Some(j) = self.plots[..i].iter().position(|o| o.id == pl.id) {
+                push(format!("{p}.id"), format!("plot id {:?} already used by plots[{j}]", pl.id));
+            }
+            for a in 0..3 {
+                if !(pl.bounds.min[a] < pl.bounds.max[a]) {
+                    push(
+                        format!("{p}.bounds"),
+                        format!("min must be below max on every axis, axis {a}: {} >= {}", pl.bounds.min[a], pl.bounds.max[a]),
+                    );
+                    break;
+                }
+            }
+            if pl.rows.is_empty() {
+                push(format!("{p}.rows"), "at least one row is required".into());
+            }
+            for (j, r) in pl.rows.iter().enumerate() {
+                let rp = format!("{p}.rows[{j}]");
+                if r.genotype.is_empty() {
+                    push(format!("{rp}.genotype"), "must not be empty".into());
+                }
+                if !(r.x_range[0] < r.x_range[1]) {
+                    push(format!("{rp}.x_range"), format!("must be increasing, found {:?}", r.x_range));
+                }
+                if pl.rows[..j].iter().any(|o| o.index == r.index) {
+                    push(format!("{rp}.index"), format!("row index {} used twice", r.index));
+                }
+            }
+            if pl.positions.len() != 3 {
+                push(format!("{p}.positions"), format!("expected 3 rig positions, found {}", pl.positions.len()));
+            }
+            for (j, pos) in pl.positions.iter().enumerate() {
+                if pos.iter().any(|x| !x.is_finite()) {
+                    push(format!("{p}.positions[{j}]"), "must be finite".into());
+                }
+            }
+        }
+
+        let s = &self.schedule;
+        if let Err(e) = validate_cron(&s.cron) {
+            push("schedule.cron".into(), e);
+        }
+        if s.timezone.is_empty() || !(s.timezone == "UTC" || s.timezone.contains('/')) {
+            push("schedule.timezone".into(), format!("expected an IANA zone like \"Europe/Zurich\" or \"UTC\", found {:?}", s.timezone));
+        }
+        if parse_hh_mm(&s.window_end).is_none() {
+            push("schedule.window_end".into(), format!("expected HH:MM, found {:?}", s.window_end));
+        }
+
+        let c = &self.capture;
+        for i in c.camera_config().validate() {
+            push(format!("capture.{}", i.key), i.message);
+        }
+        if c.timeout_ms == 0 {
+            push("capture.timeout_ms".into(), "must be > 0".into());
+        }
+
+        let pi = &self.pipeline;
+        if pi.steps == 0 {
+            push("pipeline.steps".into(), "must be > 0".into());
+        }
+        if pi.downscale == 0 {
+            push("pipeline.downscale".into(), "must be >= 1".into());
+        }
+
+        let mq = &self.mqtt;
+        if !(mq.url.starts_with("mqtt://") || mq.url.starts_with("mqtts://")) {
+            push("mqtt.url".into(), format!("expected mqtt://host:port, found {:?}", mq.url));
+        }
+        if mq.prefix.is_empty() || mq.prefix.contains('#') || mq.prefix.contains('+') {
+            push("mqtt.prefix".into(), format!("must be a non-empty topic without wildcards, found {:?}", mq.prefix));
+        }
+
+        let st = &self.storage;
+        if st.root.as_os_str().is_empty() {
+            push("storage.root".into(), "must not be empty".into());
+        }
+        if !(st.min_free_gb >= 0.0) {
+            push("storage.min_free_gb".into(), format!("must be >= 0, found {}", st.min_free_gb));
+        }
+        v
+    }
+}
+
+fn validate_intrinsics(p: &str, k: &Intrinsics, push: &mut impl FnMut(String, String)) {
+    if k.width == 0 || k.height == 0 {
+        push(format!("{p}.width"), format!("image size must be non-zero, found {}x{}", k.width, k.height));
+    }
+    for (name, v) in [("fx", k.fx), ("fy", k.fy)] {
+        if !(v > 0.0 && v.is_finite()) {
+            push(format!("{p}.{name}"), format!("must be > 0, found {v}"));
+        }
+    }
+    if !(k.cx >= 0.0 && k.cx <= k.width as f64) {
+        push(format!("{p}.cx"), format!("must lie inside the image (0..{}), found {}", k.width, k.cx));
+    }
+    if !(k.cy >= 0.0 && k.cy <= k.height as f64) {
+        push(format!("{p}.cy"), format!("must lie inside the image (0..{}), found {}", k.height, k.cy));
+    }
+    if k.dist.iter().any(|d| !d.is_finite()) {
+        push(format!("{p}.dist"), "must be finite".into());
+    }
+}
+
+/// `HH:MM` → minutes after midnight.
+pub fn parse_hh_mm(s: &str) -> Option<u32> {
+    let (h, m) = s.split_once(':')?;
+    if h.len() != 2 || m.len() != 2 {
+        return None;
+    }
+    let (h, m): (u32, u32) = (h.parse().ok()?, m.parse().ok()?);
+    (h < 24 && m < 60).then_some(h * 60 + m)
+}
+
+/// Checks the shape of a five-field cron expression: each field `*`, a number, a range `a-b`,
+/// a step `*/n` or `a-b/n`, or a comma list of those, within the field's bounds.
+fn validate_cron(expr: &str) -> Result<(), String> {
+    const FIELDS: [(&str, u32, u32); 5] =
+        [("minute", 0, 59), ("hour", 0, 23), ("day of month", 1, 31), ("month", 1, 12), ("day of week", 0, 7)];
+    let parts: Vec<&str> = expr.split_whitespace().collect();
+    if parts.len() != 5 {
+        return Err(format!("expected 5 fields (minute hour day month weekday), found {} in {expr:?}", parts.len()));
+    }
+    for (part, (name, lo, hi)) in parts.iter().zip(FIELDS) {
+        for item in part.split(',') {
+            let (range, step) = match item.split_once('/') {
+                Some((r, s)) => (r, Some(s)),
+                None => (item, None),
+            };
+            if let Some(s) = step {
+                if !s.parse::<u32>().is_ok_and(|s| s > 0) {
+                    return Err(format!("{name} field {part:?}: bad step {s:?}"));
+                }
+            }
+            if range == "*" {
+                continue;
+            }
+            let (a, b) = range.split_once('-').unwrap_or((range, range));
+            let in_bounds = |x: &str| x.parse::<u32>().ok().filter(|v| (lo..=hi).contains(v));
+            match (in_bounds(a), in_bounds(b)) {
+                (Some(a), Some(b)) if a <= b => {}
+                _ => return Err(format!("{name} field {part:?}: expected values in {lo}..={hi}")),
+            }
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shipped_configs_are_valid() {
+        for f in ["config/demo.toml", "config/fip.toml"] {
+            let path = Path::new(env!("CARGO_MANIFEST_DIR")).join(f);
+            if let Err(e) = Config::load(&path) {
+                panic!("{e}");
+            }
+        }
+    }
+
+    #[test]
+    fn cron_shapes() {
+        for ok in ["0 22 * * *", "*/15 20-23,0-4 * * 1-5", "30 1 1 1 0"] {
+            assert_eq!(validate_cron(ok), Ok(()), "{ok}");
+        }
+        for bad in ["0 22 * *", "60 22 * * *", "0 25 * * *", "0 22 * * 8", "*/0 * * * *", "a * * * *", "5-2 * * * *"] {
+            assert!(validate_cron(bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn hh_mm() {
+        assert_eq!(parse_hh_mm("05:30"), Some(330));
+        assert_eq!(parse_hh_mm("24:00"), None);
+        assert_eq!(parse_hh_mm("5:30"), None);
+    }
+}

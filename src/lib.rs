@@ -5,6 +5,7 @@
 
 pub mod config;
 pub mod geometry;
+pub mod phenotype;
 pub mod sim;
 pub mod splat;
 pub mod store;
