@@ -221,7 +221,13 @@ impl CaptureConfig {
 
 impl Default for CaptureConfig {
     fn default() -> Self {
-        Self { exposure_us: 2000.0, gain_db: 0.0, pixel_format: PixelFormat::Rgb8, timeout_ms: 2000, retries: 2 }
+        Self {
+            exposure_us: 2000.0,
+            gain_db: 0.0,
+            pixel_format: PixelFormat::Rgb8,
+            timeout_ms: 2000,
+            retries: 2,
+        }
     }
 }
 
@@ -297,8 +303,9 @@ impl Config {
     /// Reads and fully validates a config file.
     pub fn load(path: &Path) -> Result<Config, ConfigError> {
         let err = |issues| ConfigError { file: path.to_path_buf(), issues };
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| err(vec![ConfigIssue { path: String::new(), message: format!("cannot read: {e}") }]))?;
+        let text = std::fs::read_to_string(path).map_err(|e| {
+            err(vec![ConfigIssue { path: String::new(), message: format!("cannot read: {e}") }])
+        })?;
         let cfg = Self::parse(&text).map_err(|i| err(vec![i]))?;
         let issues = cfg.validate();
         if issues.is_empty() {
@@ -328,8 +335,13 @@ impl Config {
         let mut v = Vec::new();
         let mut push = |path: String, message: String| v.push(ConfigIssue { path, message });
 
-        if self.rig.id.is_empty() || !self.rig.id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
-            push("rig.id".into(), format!("must be non-empty letters, digits, '-' or '_', found {:?}", self.rig.id));
+        if self.rig.id.is_empty()
+            || !self.rig.id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+        {
+            push(
+                "rig.id".into(),
+                format!("must be non-empty letters, digits, '-' or '_', found {:?}", self.rig.id),
+            );
         }
         if self.rig.cameras.is_empty() {
             push("rig.cameras".into(), "at least one camera is required".into());
@@ -340,10 +352,16 @@ impl Config {
                 push(format!("{p}.number"), "camera numbers start at 1".into());
             }
             if let Some(j) = self.rig.cameras[..i].iter().position(|o| o.number == c.number) {
-                push(format!("{p}.number"), format!("camera number {} already used by rig.cameras[{j}]", c.number));
+                push(
+                    format!("{p}.number"),
+                    format!("camera number {} already used by rig.cameras[{j}]", c.number),
+                );
             }
             if let Some(j) = self.rig.cameras[..i].iter().position(|o| o.serial == c.serial) {
-                push(format!("{p}.serial"), format!("serial {:?} already used by rig.cameras[{j}]", c.serial));
+                push(
+                    format!("{p}.serial"),
+                    format!("serial {:?} already used by rig.cameras[{j}]", c.serial),
+                );
             }
             validate_intrinsics(&format!("{p}.intrinsics"), &c.intrinsics, &mut push);
             let q = c.pose.rotation_wxyz;
@@ -371,10 +389,9 @@ impl Config {
                     }
                     match &c.replay_dir {
                         None => push(format!("{p}.replay_dir"), "required for backend \"replay\"".into()),
-                        Some(d) if !d.join("images").is_dir() => push(
-                            format!("{p}.replay_dir"),
-                            format!("{} has no images/ folder", d.display()),
-                        ),
+                        Some(d) if !d.join("images").is_dir() => {
+                            push(format!("{p}.replay_dir"), format!("{} has no images/ folder", d.display()))
+                        }
                         Some(_) => {}
                     }
                 }
@@ -399,7 +416,10 @@ impl Config {
         for (i, pl) in self.plots.iter().enumerate() {
             let p = format!("plots[{i}]");
             if pl.id.is_empty() || !pl.id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
-                push(format!("{p}.id"), format!("must be non-empty letters, digits, '-' or '_', found {:?}", pl.id));
+                push(
+                    format!("{p}.id"),
+                    format!("must be non-empty letters, digits, '-' or '_', found {:?}", pl.id),
+                );
             }
             if let Some(j) = self.plots[..i].iter().position(|o| o.id == pl.id) {
                 push(format!("{p}.id"), format!("plot id {:?} already used by plots[{j}]", pl.id));
@@ -408,7 +428,10 @@ impl Config {
                 if !(pl.bounds.min[a] < pl.bounds.max[a]) {
                     push(
                         format!("{p}.bounds"),
-                        format!("min must be below max on every axis, axis {a}: {} >= {}", pl.bounds.min[a], pl.bounds.max[a]),
+                        format!(
+                            "min must be below max on every axis, axis {a}: {} >= {}",
+                            pl.bounds.min[a], pl.bounds.max[a]
+                        ),
                     );
                     break;
                 }
@@ -429,7 +452,10 @@ impl Config {
                 }
             }
             if pl.positions.len() != 3 {
-                push(format!("{p}.positions"), format!("expected 3 rig positions, found {}", pl.positions.len()));
+                push(
+                    format!("{p}.positions"),
+                    format!("expected 3 rig positions, found {}", pl.positions.len()),
+                );
             }
             for (j, pos) in pl.positions.iter().enumerate() {
                 if pos.iter().any(|x| !x.is_finite()) {
@@ -443,7 +469,10 @@ impl Config {
             push("schedule.cron".into(), e);
         }
         if s.timezone.is_empty() || !(s.timezone == "UTC" || s.timezone.contains('/')) {
-            push("schedule.timezone".into(), format!("expected an IANA zone like \"Europe/Zurich\" or \"UTC\", found {:?}", s.timezone));
+            push(
+                "schedule.timezone".into(),
+                format!("expected an IANA zone like \"Europe/Zurich\" or \"UTC\", found {:?}", s.timezone),
+            );
         }
         if parse_hh_mm(&s.window_end).is_none() {
             push("schedule.window_end".into(), format!("expected HH:MM, found {:?}", s.window_end));
@@ -470,7 +499,10 @@ impl Config {
             push("mqtt.url".into(), format!("expected mqtt://host:port, found {:?}", mq.url));
         }
         if mq.prefix.is_empty() || mq.prefix.contains('#') || mq.prefix.contains('+') {
-            push("mqtt.prefix".into(), format!("must be a non-empty topic without wildcards, found {:?}", mq.prefix));
+            push(
+                "mqtt.prefix".into(),
+                format!("must be a non-empty topic without wildcards, found {:?}", mq.prefix),
+            );
         }
 
         let st = &self.storage;
@@ -517,11 +549,19 @@ pub fn parse_hh_mm(s: &str) -> Option<u32> {
 /// Checks the shape of a five-field cron expression: each field `*`, a number, a range `a-b`,
 /// a step `*/n` or `a-b/n`, or a comma list of those, within the field's bounds.
 fn validate_cron(expr: &str) -> Result<(), String> {
-    const FIELDS: [(&str, u32, u32); 5] =
-        [("minute", 0, 59), ("hour", 0, 23), ("day of month", 1, 31), ("month", 1, 12), ("day of week", 0, 7)];
+    const FIELDS: [(&str, u32, u32); 5] = [
+        ("minute", 0, 59),
+        ("hour", 0, 23),
+        ("day of month", 1, 31),
+        ("month", 1, 12),
+        ("day of week", 0, 7),
+    ];
     let parts: Vec<&str> = expr.split_whitespace().collect();
     if parts.len() != 5 {
-        return Err(format!("expected 5 fields (minute hour day month weekday), found {} in {expr:?}", parts.len()));
+        return Err(format!(
+            "expected 5 fields (minute hour day month weekday), found {} in {expr:?}",
+            parts.len()
+        ));
     }
     for (part, (name, lo, hi)) in parts.iter().zip(FIELDS) {
         for item in part.split(',') {
@@ -567,7 +607,9 @@ mod tests {
         for ok in ["0 22 * * *", "*/15 20-23,0-4 * * 1-5", "30 1 1 1 0"] {
             assert_eq!(validate_cron(ok), Ok(()), "{ok}");
         }
-        for bad in ["0 22 * *", "60 22 * * *", "0 25 * * *", "0 22 * * 8", "*/0 * * * *", "a * * * *", "5-2 * * * *"] {
+        for bad in
+            ["0 22 * *", "60 22 * * *", "0 25 * * *", "0 22 * * 8", "*/0 * * * *", "a * * * *", "5-2 * * * *"]
+        {
             assert!(validate_cron(bad).is_err(), "{bad}");
         }
     }

@@ -6,11 +6,17 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+use anyhow::Context;
 use clap::{Parser, Subcommand};
 use wheat3dgs::config::Config;
+use wheat3dgs::sim::Preset;
 
 #[derive(Parser)]
-#[command(name = "wheatd", version, about = "Edge daemon of a wheat phenotyping rig: capture, 3D Gaussian Splatting, wheat head traits, MQTT")]
+#[command(
+    name = "wheatd",
+    version,
+    about = "Edge daemon of a wheat phenotyping rig: capture, 3D Gaussian Splatting, wheat head traits, MQTT"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -18,6 +24,18 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Write a synthetic plot dataset with exact ground truth (same seed, same bytes).
+    Simulate {
+        /// Size preset: tiny, small, plot or full.
+        #[arg(long, default_value = "small")]
+        preset: String,
+        /// Output dataset folder (created; existing files are overwritten).
+        #[arg(long)]
+        out: PathBuf,
+        /// Seed of the plot, the images' noise and every other random draw.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
     /// Validate a config file; every error names its key path (exit 2 on errors).
     CheckConfig {
         /// The TOML config file.
@@ -54,7 +72,37 @@ fn main() -> ExitCode {
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::CheckConfig { file } => check_config(&file),
+        Command::Simulate { preset, out, seed } => simulate(&preset, &out, seed),
     }
+}
+
+fn simulate(preset: &str, out: &std::path::Path, seed: u64) -> anyhow::Result<ExitCode> {
+    let preset: Preset = preset.parse().map_err(|e: wheat3dgs::sim::SimError| usage(e.to_string()))?;
+    let summary = wheat3dgs::sim::write_dataset(preset, seed, out)
+        .with_context(|| format!("simulating preset {preset} into {}", out.display()))?;
+    let i = &summary.info;
+    let t = &summary.timings;
+    println!(
+        "{}: preset {} seed {}: {} heads ({} seen), {} views {}x{}, {} visible head instances, {} sparse points",
+        out.display(),
+        i.preset,
+        i.seed,
+        i.n_heads,
+        i.heads_seen,
+        i.n_views,
+        i.width,
+        i.height,
+        i.visible_instances,
+        i.n_points3d
+    );
+    println!(
+        "time: {:.2} s total ({:.2} s scene, {:.2} s shadows, {:.2} s per view)",
+        t.total_s,
+        t.generate_s,
+        t.shadow_map_s,
+        t.mean_render_s()
+    );
+    Ok(ExitCode::SUCCESS)
 }
 
 fn check_config(file: &std::path::Path) -> anyhow::Result<ExitCode> {

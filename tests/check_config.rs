@@ -56,7 +56,8 @@ fn each_bad_value_is_named_by_its_key_path() {
         assert!(text.contains(from), "fixture lost {from:?}");
         let (code, out, err) = run(&text.replacen(from, to, 1));
         assert_eq!(code, 2, "{key}: {out}{err}");
-        let line = out.lines().find(|l| l.contains(key)).unwrap_or_else(|| panic!("no line names {key}: {out}"));
+        let line =
+            out.lines().find(|l| l.contains(key)).unwrap_or_else(|| panic!("no line names {key}: {out}"));
         assert!(line.contains(words), "{line}");
         assert!(!err.contains("panicked"), "{err}");
     }
@@ -75,7 +76,10 @@ fn several_errors_give_one_line_each() {
 fn unknown_keys_and_wrong_types_name_the_key_and_line() {
     let (code, out, _) = run(&demo().replacen("[capture]\n", "[capture]\nexposure = 3\n", 1));
     assert_eq!(code, 2);
-    assert!(out.contains("capture") && out.contains("unknown field `exposure`") && out.contains("line"), "{out}");
+    assert!(
+        out.contains("capture") && out.contains("unknown field `exposure`") && out.contains("line"),
+        "{out}"
+    );
     assert_eq!(out.lines().count(), 1, "{out}");
 
     let (code, out, _) = run(&demo().replacen("fx = 1242.8220858895706", "fx = \"big\"", 1));

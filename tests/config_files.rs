@@ -20,8 +20,14 @@ fn demo_config_matches_the_simulated_rig() {
         for c in 1..=rig::N_CAMERAS {
             let p = PoseConfig::from_pose(&rig::camera_in_rig(c).unwrap());
             println!("[[rig.cameras]]\nnumber = {c}\nbackend = \"mock\"\nserial = \"SIM-{c:04}\"\nmodel = \"simulated DFK 38UX304\"");
-            println!("intrinsics = {{ width = {}, height = {}, fx = {:?}, fy = {:?}, cx = {:?}, cy = {:?} }}", k.width, k.height, k.fx, k.fy, k.cx, k.cy);
-            println!("pose = {{ rotation_wxyz = {:?}, translation = {:?} }}\n", p.rotation_wxyz, p.translation);
+            println!(
+                "intrinsics = {{ width = {}, height = {}, fx = {:?}, fy = {:?}, cx = {:?}, cy = {:?} }}",
+                k.width, k.height, k.fx, k.fy, k.cx, k.cy
+            );
+            println!(
+                "pose = {{ rotation_wxyz = {:?}, translation = {:?} }}\n",
+                p.rotation_wxyz, p.translation
+            );
         }
     }
     let cfg = load("demo.toml");

@@ -133,8 +133,10 @@ pub fn match_heads(
     tolerance_m: f64,
 ) -> Result<Vec<(usize, usize, f64)>> {
     let dist = |a: &HeadRecord, b: &HeadRecord| {
-        ((a.centre[0] - b.centre[0]).powi(2) + (a.centre[1] - b.centre[1]).powi(2) + (a.centre[2] - b.centre[2]).powi(2))
-            .sqrt()
+        ((a.centre[0] - b.centre[0]).powi(2)
+            + (a.centre[1] - b.centre[1]).powi(2)
+            + (a.centre[2] - b.centre[2]).powi(2))
+        .sqrt()
     };
     let mut out = Vec::new();
     match by {
@@ -148,7 +150,10 @@ pub fn match_heads(
             let mut seen = std::collections::BTreeSet::new();
             for (i, r) in reference.iter().enumerate() {
                 if !seen.insert(r.id) {
-                    return Err(PhenotypeError::InvalidInput(format!("reference has head id {} twice", r.id)));
+                    return Err(PhenotypeError::InvalidInput(format!(
+                        "reference has head id {} twice",
+                        r.id
+                    )));
                 }
                 if let Some(&j) = by_id.get(&r.id) {
                     out.push((i, j, dist(r, &estimate[j])));
@@ -162,7 +167,9 @@ pub fn match_heads(
                     message: format!("must be finite and > 0, found {tolerance_m}"),
                 });
             }
-            if let Some(h) = reference.iter().chain(estimate).find(|h| h.centre.iter().any(|v| !v.is_finite())) {
+            if let Some(h) =
+                reference.iter().chain(estimate).find(|h| h.centre.iter().any(|v| !v.is_finite()))
+            {
                 return Err(PhenotypeError::InvalidInput(format!("head {} has a non-finite centre", h.id)));
             }
             if estimate.is_empty() {
@@ -212,7 +219,11 @@ fn metric_set(pairs: &[(u32, f64, f64)]) -> MetricSet {
 /// Matches `estimate` to `reference` and computes the agreement of every trait.
 ///
 /// Pairs where either side lacks the trait are left out of that trait's metrics.
-pub fn agreement(reference: &[HeadRecord], estimate: &[HeadRecord], params: &AgreementParams) -> Result<AgreementReport> {
+pub fn agreement(
+    reference: &[HeadRecord],
+    estimate: &[HeadRecord],
+    params: &AgreementParams,
+) -> Result<AgreementReport> {
     let matches = match_heads(reference, estimate, params.match_by, params.tolerance_m)?;
     let pairs: Vec<MatchedPair> = matches
         .iter()
@@ -228,8 +239,10 @@ pub fn agreement(reference: &[HeadRecord], estimate: &[HeadRecord], params: &Agr
         used_r[i] = true;
         used_e[j] = true;
     }
-    let unmatched_reference_ids = reference.iter().zip(&used_r).filter(|(_, u)| !**u).map(|(h, _)| h.id).collect();
-    let unmatched_estimate_ids = estimate.iter().zip(&used_e).filter(|(_, u)| !**u).map(|(h, _)| h.id).collect();
+    let unmatched_reference_ids =
+        reference.iter().zip(&used_r).filter(|(_, u)| !**u).map(|(h, _)| h.id).collect();
+    let unmatched_estimate_ids =
+        estimate.iter().zip(&used_e).filter(|(_, u)| !**u).map(|(h, _)| h.id).collect();
 
     let mut traits = Vec::new();
     for t in Trait::ALL {
@@ -256,7 +269,13 @@ pub fn agreement(reference: &[HeadRecord], estimate: &[HeadRecord], params: &Agr
             }
             Err(e) => (None, Vec::new(), Some(e.to_string())),
         };
-        traits.push(TraitAgreement { trait_: t, all, filtered, dropped_reference_ids: dropped, filter_error });
+        traits.push(TraitAgreement {
+            trait_: t,
+            all,
+            filtered,
+            dropped_reference_ids: dropped,
+            filter_error,
+        });
     }
     Ok(AgreementReport {
         match_by: params.match_by,
@@ -295,7 +314,10 @@ mod tests {
 
     #[test]
     fn centre_matching_is_one_to_one_and_closest_first() {
-        let r = vec![head(1, 1, [0.0, 0.0, 0.0], None, None, None), head(2, 1, [0.1, 0.0, 0.0], None, None, None)];
+        let r = vec![
+            head(1, 1, [0.0, 0.0, 0.0], None, None, None),
+            head(2, 1, [0.1, 0.0, 0.0], None, None, None),
+        ];
         // Estimate 10 is close to both 1 (5 mm) and 2 (... no, 9.5 cm); 11 is 8 mm from ref 1.
         let e = vec![
             head(10, 0, [0.005, 0.0, 0.0], None, None, None),
@@ -308,7 +330,10 @@ mod tests {
         assert!((m[0].2 - 0.005).abs() < 1e-12);
         // Id matching pairs equal ids only, and rejects duplicates.
         let e2 = vec![head(2, 0, [9.0; 3], None, None, None), head(7, 0, [0.0; 3], None, None, None)];
-        assert_eq!(match_heads(&r, &e2, MatchBy::Id, 0.0).unwrap().iter().map(|m| (m.0, m.1)).collect::<Vec<_>>(), [(1, 0)]);
+        assert_eq!(
+            match_heads(&r, &e2, MatchBy::Id, 0.0).unwrap().iter().map(|m| (m.0, m.1)).collect::<Vec<_>>(),
+            [(1, 0)]
+        );
         let dup = vec![head(2, 0, [0.0; 3], None, None, None), head(2, 0, [0.0; 3], None, None, None)];
         assert!(match_heads(&r, &dup, MatchBy::Id, 0.0).is_err());
         assert!(match_heads(&r, &e, MatchBy::Centre, 0.0).is_err());
@@ -341,12 +366,18 @@ mod tests {
         let len = &rep.traits[0];
         assert_eq!(len.trait_, Trait::Length);
         // MAE by hand over all 60 pairs.
-        let mae_all: f64 = r.iter().zip(&e).map(|(a, b)| (a.length_cm.unwrap() - b.length_cm.unwrap()).abs()).sum::<f64>() / 60.0;
+        let mae_all: f64 =
+            r.iter().zip(&e).map(|(a, b)| (a.length_cm.unwrap() - b.length_cm.unwrap()).abs()).sum::<f64>()
+                / 60.0;
         assert!((len.all.per_instance.mae.unwrap() - mae_all).abs() < 1e-12);
         assert_eq!(len.all.per_row.n, 4);
         // The 4 failure cases (ids 7, 22, 37, 52) are exactly those dropped... at least those.
         for id in [7, 22, 37, 52] {
-            assert!(len.dropped_reference_ids.contains(&id), "failure case {id} kept: {:?}", len.dropped_reference_ids);
+            assert!(
+                len.dropped_reference_ids.contains(&id),
+                "failure case {id} kept: {:?}",
+                len.dropped_reference_ids
+            );
         }
         assert!(len.dropped_reference_ids.len() <= 4 + 5, "{:?}", len.dropped_reference_ids);
         let f = len.filtered.as_ref().unwrap();

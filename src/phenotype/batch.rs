@@ -91,7 +91,9 @@ pub fn head_files(dir: &Path) -> Result<Vec<(u32, PathBuf)>> {
         let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
         let id: u32 = stem.parse().map_err(|_| PhenotypeError::File {
             path: path.clone(),
-            message: format!("expected a file named <id>.ply/.txt/.xyz with an integer id, found stem {stem:?}"),
+            message: format!(
+                "expected a file named <id>.ply/.txt/.xyz with an integer id, found stem {stem:?}"
+            ),
         })?;
         if let Some(prev) = out.insert(id, path.clone()) {
             return Err(PhenotypeError::File {
@@ -113,7 +115,12 @@ pub fn read_head_cloud(path: &Path) -> Result<Vec<[f64; 3]>> {
 ///
 /// Degenerate heads are kept with empty traits and their reason. A file that cannot be read,
 /// or holds a non-finite coordinate, fails the whole call naming the file.
-pub fn measure_folder(dir: &Path, params: &TraitParams, plot: Option<&PlotInfo>, seed: u64) -> Result<Vec<MeasuredHead>> {
+pub fn measure_folder(
+    dir: &Path,
+    params: &TraitParams,
+    plot: Option<&PlotInfo>,
+    seed: u64,
+) -> Result<Vec<MeasuredHead>> {
     params.check()?;
     let files = head_files(dir)?;
     files
@@ -121,7 +128,9 @@ pub fn measure_folder(dir: &Path, params: &TraitParams, plot: Option<&PlotInfo>,
         .map(|(id, path)| {
             let pts = read_head_cloud(path)?;
             let m = measure_head(&pts, params, head_seed(seed, *id)).map_err(|e| match e {
-                PhenotypeError::NonFinitePoint { .. } => PhenotypeError::File { path: path.clone(), message: e.to_string() },
+                PhenotypeError::NonFinitePoint { .. } => {
+                    PhenotypeError::File { path: path.clone(), message: e.to_string() }
+                }
                 other => other,
             })?;
             Ok(MeasuredHead { record: head_record(*id, &m, plot), measurement: m, source: path.clone() })
@@ -168,9 +177,10 @@ mod tests {
         assert_eq!(ids, [2, 3, 10]);
         let r2 = &out[0].record;
         assert_eq!((r2.row, r2.genotype.as_str()), (1, "A"));
-        // Length in cm: close to the ellipsoid's 8 cm axis (percentile-trimmed, f32 file).
+        // Length in cm: the ellipsoid's 8 cm axis, shortened by the percentile and SOR tip
+        // trimming (see traits::tests) by at most 6 %.
         let l = r2.length_cm.unwrap();
-        assert!(l > 7.7 && l < 8.0, "length {l} cm");
+        assert!(l > 7.5 && l < 8.0, "length {l} cm");
         assert!(r2.volume_cm3.unwrap() > 0.98 * 4.0 / 3.0 * std::f64::consts::PI * 4.0 * 0.6 * 0.5);
         assert!(out[1].record.length_cm.is_none());
         assert!(out[1].reason().unwrap().contains("too few points"));

@@ -79,12 +79,17 @@ impl Gaussian2 {
         c[0][0] * c[1][1] - c[0][1] * c[1][0]
     }
 
+    /// Whether the covariance is positive definite (determinant > 0).
+    fn is_regular(&self) -> bool {
+        self.det() > 0.0
+    }
+
     /// Squared Mahalanobis distance of `p`; infinite when the covariance is singular.
     pub fn mahalanobis_sq(&self, p: &[f64; 2]) -> f64 {
-        let det = self.det();
-        if !(det > 0.0) {
+        if !self.is_regular() {
             return f64::INFINITY;
         }
+        let det = self.det();
         let c = &self.covariance;
         let (dx, dy) = (p[0] - self.location[0], p[1] - self.location[1]);
         (c[1][1] * dx * dx - 2.0 * c[0][1] * dx * dy + c[0][0] * dy * dy) / det
@@ -92,7 +97,10 @@ impl Gaussian2 {
 
     fn scaled(&self, f: f64) -> Self {
         let c = &self.covariance;
-        Gaussian2 { location: self.location, covariance: [[c[0][0] * f, c[0][1] * f], [c[1][0] * f, c[1][1] * f]] }
+        Gaussian2 {
+            location: self.location,
+            covariance: [[c[0][0] * f, c[0][1] * f], [c[1][0] * f, c[1][1] * f]],
+        }
     }
 
     /// Mean and (1/n) covariance of the points selected by `idx`.
@@ -139,24 +147,25 @@ fn closest(points: &[[f64; 2]], g: &Gaussian2, h: usize) -> Vec<usize> {
     idx
 }
 
-/// C-steps from `g` until the determinant stops decreasing (at most `max_steps`).
-fn c_steps(points: &[[f64; 2]], mut g: Gaussian2, h: usize, max_steps: usize) -> (Gaussian2, Vec<usize>) {
-    let mut idx = closest(points, &g, h);
-    let mut next = Gaussian2::of(points, &idx);
+/// The h-subset closest to `start`, then up to `max_steps` C-steps while the determinant
+/// decreases. Returns the final estimate and its subset.
+fn c_steps(points: &[[f64; 2]], start: &Gaussian2, h: usize, max_steps: usize) -> (Gaussian2, Vec<usize>) {
+    let mut idx = closest(points, start, h);
+    let mut g = Gaussian2::of(points, &idx);
     for _ in 0..max_steps {
-        if !(next.det() < g.det()) || next.det() <= 0.0 {
+        if !g.is_regular() {
+            break;
+        }
+        let next_idx = closest(points, &g, h);
+        let next = Gaussian2::of(points, &next_idx);
+        // A C-step never increases the determinant; stop when it no longer decreases.
+        if next.det().is_nan() || next.det() >= g.det() {
             break;
         }
         g = next;
-        idx = closest(points, &g, h);
-        next = Gaussian2::of(points, &idx);
+        idx = next_idx;
     }
-    // `next` is the estimate of `idx`; keep it when it is no worse.
-    if next.det() <= g.det() {
-        (next, idx)
-    } else {
-        (g, idx)
-    }
+    (g, idx)
 }
 
 /// Robust location and covariance of 2D points by FastMCD, corrected and reweighted as
@@ -189,33 +198,33 @@ pub fn min_cov_det(points: &[[f64; 2]], params: &McdParams) -> Result<Mcd> {
         // singular.
         let mut idx = index::sample(&mut rng, n, 3).into_vec();
         let mut g = Gaussian2::of(points, &idx);
-        while !(g.det() > 0.0) && idx.len() < n {
+        while !g.is_regular() && idx.len() < n {
             let j = rng.gen_range(0..n);
             if !idx.contains(&j) {
                 idx.push(j);
                 g = Gaussian2::of(points, &idx);
             }
         }
-        if !(g.det() > 0.0) {
+        if !g.is_regular() {
             continue;
         }
-        let (g2, _) = c_steps(points, g, h, 2);
+        let (g2, _) = c_steps(points, &g, h, 2);
         starts.push((g2.det(), g2));
     }
     starts.sort_by(|a, b| a.0.total_cmp(&b.0));
     starts.truncate(params.n_best.max(1));
     let mut best: Option<(f64, Gaussian2, Vec<usize>)> = None;
     for (_, g) in starts {
-        let (g, idx) = c_steps(points, g, h, 100);
+        let (g, idx) = c_steps(points, &g, h, 100);
         let det = g.det();
-        if best.as_ref().is_none_or(|b| det < b.0) {
+        if best.as_ref().map_or(true, |b| det < b.0) {
             best = Some((det, g, idx));
         }
     }
-    let Some((det, raw, raw_idx)) = best else {
+    let Some((_, raw, raw_idx)) = best else {
         return Err(PhenotypeError::InvalidInput("MCD: all points lie on one line".into()));
     };
-    if !(det > 0.0) {
+    if !raw.is_regular() {
         return Err(PhenotypeError::InvalidInput(format!(
             "MCD: {h} of {n} points lie on one line (singular covariance)"
         )));
@@ -242,7 +251,7 @@ pub fn min_cov_det(points: &[[f64; 2]], params: &McdParams) -> Result<Mcd> {
     if params.consistency == Consistency::Pison {
         reweighted = reweighted.scaled(pison_factor(0.975));
     }
-    if !(reweighted.det() > 0.0) {
+    if !reweighted.is_regular() {
         return Err(PhenotypeError::InvalidInput("MCD: reweighted covariance is singular".into()));
     }
     let mut support = vec![false; n];
@@ -311,7 +320,11 @@ mod tests {
         let mut planted = Vec::new();
         for k in 0..20 {
             let r = 9.0 + rng.gen_range(0.0..2.0);
-            let e = if k % 2 == 0 { 0.9 * r + 1.0 + rng.gen_range(2.5..4.0) } else { 0.9 * r + 1.0 - rng.gen_range(2.5..4.0) };
+            let e = if k % 2 == 0 {
+                0.9 * r + 1.0 + rng.gen_range(2.5..4.0)
+            } else {
+                0.9 * r + 1.0 - rng.gen_range(2.5..4.0)
+            };
             planted.push(pts.len());
             pts.push([r, e]);
         }

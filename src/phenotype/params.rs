@@ -77,7 +77,10 @@ impl TraitParams {
             push("subsample_max_points", format!("must be >= 4, found {}", self.subsample_max_points));
         }
         if self.hdbscan_min_cluster_size < 2 {
-            push("hdbscan_min_cluster_size", format!("must be >= 2, found {}", self.hdbscan_min_cluster_size));
+            push(
+                "hdbscan_min_cluster_size",
+                format!("must be >= 2, found {}", self.hdbscan_min_cluster_size),
+            );
         }
         if self.hdbscan_min_samples < 1 {
             push("hdbscan_min_samples", format!("must be >= 1, found {}", self.hdbscan_min_samples));
@@ -99,7 +102,10 @@ impl TraitParams {
         }
         let [lo, hi] = self.length_percentiles;
         if !(0.0..=100.0).contains(&lo) || !(0.0..=100.0).contains(&hi) || lo >= hi {
-            push("length_percentiles", format!("must be [lo, hi] with 0 <= lo < hi <= 100, found [{lo}, {hi}]"));
+            push(
+                "length_percentiles",
+                format!("must be [lo, hi] with 0 <= lo < hi <= 100, found [{lo}, {hi}]"),
+            );
         }
         if !(self.width_percentile > 0.0 && self.width_percentile <= 100.0) {
             push("width_percentile", format!("must be in (0, 100], found {}", self.width_percentile));

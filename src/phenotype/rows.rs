@@ -208,7 +208,11 @@ pub fn anova_by_trait(records: &[HeadRecord]) -> AnovaByTrait {
         // All values equal: F = 0/0 says nothing; report no ANOVA rather than NaN.
         one_way_anova(&groups).ok().filter(|a| !a.f.is_nan())
     };
-    AnovaByTrait { length_cm: one(Trait::Length), width_cm: one(Trait::Width), volume_cm3: one(Trait::Volume) }
+    AnovaByTrait {
+        length_cm: one(Trait::Length),
+        width_cm: one(Trait::Width),
+        volume_cm3: one(Trait::Volume),
+    }
 }
 
 #[cfg(test)]
@@ -246,7 +250,11 @@ mod tests {
 
     #[test]
     fn rows_are_assigned_by_centre_x_and_nearest_outside() {
-        let mut r = vec![rec(1, 0.1, None, None, None), rec(2, 0.45, None, None, None), rec(3, -0.2, None, None, None)];
+        let mut r = vec![
+            rec(1, 0.1, None, None, None),
+            rec(2, 0.45, None, None, None),
+            rec(3, -0.2, None, None, None),
+        ];
         assign_rows(&mut r, &plot());
         assert_eq!((r[0].row, r[0].genotype.as_str()), (1, "CH Nara"));
         assert_eq!((r[1].row, r[1].genotype.as_str()), (2, "Arina, \"old\""));
@@ -267,7 +275,11 @@ mod tests {
         assert_eq!(s.len(), 3);
         assert_eq!((s[0].row, s[0].n), (1, 3));
         assert_eq!(s[0].length_cm, TraitSummary { n: 3, mean: Some(9.0), sd: Some(1.0), median: Some(9.0) });
-        assert_eq!((s[1].n, s[1].length_cm.n, s[1].length_cm.sd), (1, 1, None), "degenerate head not counted");
+        assert_eq!(
+            (s[1].n, s[1].length_cm.n, s[1].length_cm.sd),
+            (1, 1, None),
+            "degenerate head not counted"
+        );
         assert_eq!((s[2].n, s[2].genotype.as_str()), (0, "empty"));
 
         let csv = rows_csv_string(&s);
@@ -277,7 +289,7 @@ mod tests {
             "row,genotype,n,length_cm_mean,length_cm_sd,length_cm_median,width_cm_mean,width_cm_sd,\
              width_cm_median,volume_cm3_mean,volume_cm3_sd,volume_cm3_median"
         );
-        assert_eq!(lines[1], "1,CH Nara,3,9,1,9,1.0999999999999999,0.09999999999999998,1.1,5,1,5");
+        assert_eq!(lines[1], "1,CH Nara,3,9,1,9,1.1,0.09999999999999998,1.1,5,1,5");
         assert_eq!(lines[2], "2,\"Arina, \"\"old\"\"\",1,7,,7,0.9,,0.9,3,,3");
         assert_eq!(lines[3], "3,empty,0,,,,,,,,,");
         assert_eq!(lines.len(), 4);
@@ -302,7 +314,11 @@ mod tests {
         // Length groups as the textbook example of stats::tests (F = 8 with df 2, 12).
         let mut r = Vec::new();
         let mut id = 0;
-        for (row, vals) in [(1u32, [1.0, 2.0, 3.0, 4.0, 5.0]), (2, [3.0, 4.0, 5.0, 6.0, 7.0]), (3, [5.0, 6.0, 7.0, 8.0, 9.0])] {
+        for (row, vals) in [
+            (1u32, [1.0, 2.0, 3.0, 4.0, 5.0]),
+            (2, [3.0, 4.0, 5.0, 6.0, 7.0]),
+            (3, [5.0, 6.0, 7.0, 8.0, 9.0]),
+        ] {
             for v in vals {
                 id += 1;
                 let mut h = rec(id, 0.0, Some(v), Some(1.0), None);

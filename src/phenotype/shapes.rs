@@ -11,7 +11,8 @@ pub fn rng(seed: u64) -> ChaCha8Rng {
 
 fn unit_vector(rng: &mut ChaCha8Rng) -> [f64; 3] {
     loop {
-        let v: [f64; 3] = [StandardNormal.sample(rng), StandardNormal.sample(rng), StandardNormal.sample(rng)];
+        let v: [f64; 3] =
+            [StandardNormal.sample(rng), StandardNormal.sample(rng), StandardNormal.sample(rng)];
         let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
         if n > 1e-9 {
             return [v[0] / n, v[1] / n, v[2] / n];
@@ -40,7 +41,13 @@ pub fn ellipsoid_surface(rng: &mut ChaCha8Rng, n: usize, axes: [f64; 3], centre:
 /// `length`, lying in the x-z plane (chord along x, bulging towards +z), with the parabolic
 /// cross-section radius `r(s) = r_max (1 - (2 s / length)^2)` (pointed tips). Points are
 /// uniform by area (density along the arc proportional to r(s)).
-pub fn bent_spindle(rng: &mut ChaCha8Rng, n: usize, length: f64, bend_radius: f64, r_max: f64) -> Vec<[f64; 3]> {
+pub fn bent_spindle(
+    rng: &mut ChaCha8Rng,
+    n: usize,
+    length: f64,
+    bend_radius: f64,
+    r_max: f64,
+) -> Vec<[f64; 3]> {
     let mut out = Vec::with_capacity(n);
     while out.len() < n {
         let u: f64 = rng.gen_range(-1.0..1.0);

@@ -71,7 +71,7 @@ fn fit_cubic(x: &[f64], y: &[f64]) -> Result<Cubic, CurveError> {
     let n = x.len();
     let shift = x.iter().sum::<f64>() / n as f64;
     let scale = x.iter().map(|v| (v - shift).abs()).fold(0.0, f64::max);
-    if !(scale > 0.0) {
+    if scale.is_nan() || scale <= 0.0 {
         return Err(CurveError::TooFewDistinct(1));
     }
     let a = DMatrix::from_fn(n, 4, |i, j| ((x[i] - shift) / scale).powi(j as i32));
@@ -79,7 +79,7 @@ fn fit_cubic(x: &[f64], y: &[f64]) -> Result<Cubic, CurveError> {
     let svd = a.svd(true, true);
     let smax = svd.singular_values.max();
     let smin = svd.singular_values.min();
-    if !(smin > 1e-10 * smax) {
+    if smin.is_nan() || smin <= 1e-10 * smax {
         return Err(CurveError::TooFewDistinct(count_distinct(x)));
     }
     let sol = svd.solve(&b, 0.0).map_err(|e| CurveError::Spline(e.to_string()))?;
@@ -251,7 +251,9 @@ mod tests {
         let y: Vec<f64> = x.iter().map(|v| (6.0 * v).sin() * 0.1 + rng.gen_range(-0.01..0.01)).collect();
         let s = 0.02;
         let c = fit_and_sample(&x, &y, s, 0.0, 1.0, 200).unwrap();
-        let CurveKind::Smoothing { p } = c.kind else { panic!("expected the smoothing spline, got {:?}", c.kind) };
+        let CurveKind::Smoothing { p } = c.kind else {
+            panic!("expected the smoothing spline, got {:?}", c.kind)
+        };
         assert!(p > 0.0 && p < 1.0);
         assert!((c.residual_ss - s).abs() < 1e-4 * s, "residual {} vs budget {s}", c.residual_ss);
         // The fitted curve follows the sine: max deviation well below its amplitude.

@@ -178,7 +178,10 @@ fn check_pairs(a: &[f64], b: &[f64], min: usize, what: &str) -> Result<()> {
         )));
     }
     if a.len() < min {
-        return Err(PhenotypeError::InvalidInput(format!("{what} needs at least {min} pairs, found {}", a.len())));
+        return Err(PhenotypeError::InvalidInput(format!(
+            "{what} needs at least {min} pairs, found {}",
+            a.len()
+        )));
     }
     if let Some(v) = a.iter().chain(b).find(|v| !v.is_finite()) {
         return Err(PhenotypeError::InvalidInput(format!("{what} values must be finite, found {v}")));
@@ -221,11 +224,8 @@ mod tests {
         // Three groups; by hand: grand mean 5, SSB = 5*(3-5)^2 + 5*(5-5)^2 + 5*(7-5)^2 = 40,
         // SSW = 10 + 10 + 10 = 30 (each group has deviations -2,-1,0,1,2), df = (2, 12),
         // F = (40 / 2) / (30 / 12) = 8. p = P(F(2, 12) > 8) = (1 + 2*8/12)^(-6) for d1 = 2.
-        let g = vec![
-            vec![1.0, 2.0, 3.0, 4.0, 5.0],
-            vec![3.0, 4.0, 5.0, 6.0, 7.0],
-            vec![5.0, 6.0, 7.0, 8.0, 9.0],
-        ];
+        let g =
+            vec![vec![1.0, 2.0, 3.0, 4.0, 5.0], vec![3.0, 4.0, 5.0, 6.0, 7.0], vec![5.0, 6.0, 7.0, 8.0, 9.0]];
         let a = one_way_anova(&g).unwrap();
         assert_eq!((a.df_between, a.df_within), (2, 12));
         assert!(close(a.f, 8.0, 1e-12), "F = {}", a.f);
@@ -279,9 +279,9 @@ mod tests {
         assert!(close(p.p, p_exact, 1e-9), "p = {} want {p_exact}", p.p);
         assert!(close(p.p, 0.124_027_062_657_554_6, 1e-9), "p = {}", p.p);
         assert_eq!(p.n, 5);
-        // Perfect (anti-)correlation has p = 0.
+        // Perfect (anti-)correlation: r = -1 and p = 0 up to rounding.
         let q = pearson(&x, &[5.0, 4.0, 3.0, 2.0, 1.0]).unwrap();
-        assert!(close(q.r, -1.0, 1e-15) && q.p == 0.0);
+        assert!((q.r + 1.0).abs() < 1e-12 && q.p < 1e-12, "{q:?}");
     }
 
     #[test]

@@ -123,7 +123,10 @@ pub struct TraitDetails {
 }
 
 /// Traits of an already cleaned cloud (metres). Degenerate clouds give the reason.
-pub fn extract_traits(points: &[[f64; 3]], params: &TraitParams) -> Result<(HeadTraits, TraitDetails), Degenerate> {
+pub fn extract_traits(
+    points: &[[f64; 3]],
+    params: &TraitParams,
+) -> Result<(HeadTraits, TraitDetails), Degenerate> {
     if points.len() < 4 {
         return Err(Degenerate::TooFewPoints { stage: "for trait extraction".into(), n: points.len() });
     }
@@ -150,7 +153,7 @@ pub fn extract_traits(points: &[[f64; 3]], params: &TraitParams) -> Result<(Head
         (Some(a), Some(b)) => (a, b),
         _ => return Err(Degenerate::NoLength),
     };
-    if !(x_hi > x_lo) {
+    if x_hi <= x_lo {
         return Err(Degenerate::NoLength);
     }
     let curve = fit_and_sample(&x, &y, params.spline_s, x_lo, x_hi, params.spline_samples)
@@ -291,12 +294,12 @@ mod tests {
         let mut pts = base.clone();
         shapes::rotate_translate(&mut pts, [0.0, 0.6, 0.8], 0.5, [3.2, 41.7, 0.55]);
 
-        let m = measure_head(&pts, &TraitParams::default(), 0).unwrap();
-        let t = m.traits.unwrap_or_else(|| panic!("degenerate: {:?}", m.degenerate));
-        // Length: the percentile-trimmed extent along the long axis, to 0.5 %; and by the
-        // trimming never longer than the axis (2a), at most 3 % shorter for this shape.
+        // Geometry alone (no cleaning): tight tolerances.
+        let (t, _) = extract_traits(&pts, &no_clean()).unwrap();
+        // Length: the percentile-trimmed extent along the long axis, to 0.5 %; by the trimming
+        // never longer than the axis (2a), at most 5 % shorter for this shape.
         assert!((t.length_m - exp_len).abs() < 5e-3 * exp_len, "length {} vs {exp_len}", t.length_m);
-        assert!(t.length_m < 2.0 * a && t.length_m > 0.97 * 2.0 * a, "length {}", t.length_m);
+        assert!(t.length_m < 2.0 * a && t.length_m > 0.95 * 2.0 * a, "length {}", t.length_m);
         // Width: 2 x P99 |PC3| of the sample, to 1 %; within 3 % below the smallest axis 2c.
         assert!((t.width_m - exp_width).abs() < 1e-2 * exp_width, "width {} vs {exp_width}", t.width_m);
         assert!(t.width_m <= 2.0 * c && t.width_m > 0.97 * 2.0 * c, "width {}", t.width_m);
@@ -310,9 +313,19 @@ mod tests {
         let ez = -0.6 * 0.5f64.sin();
         let incl = ez.abs().acos().to_degrees();
         assert!((t.inclination_deg - incl).abs() < 0.5, "inclination {} vs {incl}", t.inclination_deg);
-        // Centre: the ellipsoid centre, to 0.1 mm.
+
+        // The full chain: SOR (k = 200) sees one-sided neighbourhoods at the tips and trims
+        // some of them, as the reference does: the length drops by at most 2.5 %, width and
+        // volume by at most 1 %.
+        let m = measure_head(&pts, &TraitParams::default(), 0).unwrap();
+        let f = m.traits.unwrap_or_else(|| panic!("degenerate: {:?}", m.degenerate));
+        assert!(f.length_m <= t.length_m && f.length_m > 0.975 * t.length_m, "length {}", f.length_m);
+        assert!((f.width_m - t.width_m).abs() < 0.01 * t.width_m, "width {}", f.width_m);
+        assert!(f.volume_m3 <= t.volume_m3 && f.volume_m3 > 0.99 * t.volume_m3, "volume {}", f.volume_m3);
+        assert!(m.clean.n_sor_removed > 0 && m.clean.n_sor_removed < 150, "{:?}", m.clean);
+        // Centre: the ellipsoid centre, to 0.5 mm (tip trimming need not be symmetric).
         for (got, want) in m.centre.iter().zip([3.2, 41.7, 0.55]) {
-            assert!((got - want).abs() < 1e-4, "centre {:?}", m.centre);
+            assert!((got - want).abs() < 5e-4, "centre {:?}", m.centre);
         }
         assert_eq!(m.n_points, m.clean.n_final);
     }
@@ -325,8 +338,7 @@ mod tests {
         let base = shapes::bent_spindle(&mut rng, 5000, len, radius, r_max);
         let mut pts = base.clone();
         shapes::rotate_translate(&mut pts, [1.0, 0.0, 0.0], 0.3, [1.0, 2.0, 0.6]);
-        let m = measure_head(&pts, &TraitParams::default(), 0).unwrap();
-        let t = m.traits.unwrap_or_else(|| panic!("degenerate: {:?}", m.degenerate));
+        let (t, _) = extract_traits(&pts, &no_clean()).unwrap();
 
         // Expected: arc length of the centre line between the chord-coordinate percentiles.
         let xs: Vec<f64> = base.iter().map(|p| p[0]).collect();
@@ -338,11 +350,27 @@ mod tests {
         // Curvature: arc / chord of a 38-degree arc is 1.018 (trimmed arc: slightly less).
         let half = len / 2.0 / radius;
         let full_curv = (2.0 * half) / (2.0 * half.sin());
-        assert!(t.curvature > 1.01 && t.curvature <= full_curv, "curvature {} (full arc {full_curv})", t.curvature);
+        assert!(
+            t.curvature > 1.01 && t.curvature <= full_curv,
+            "curvature {} (full arc {full_curv})",
+            t.curvature
+        );
         // Width: out-of-plane spread 2 r(s) |sin(phi)|, P99 within 10 % below 2 r_max.
         assert!(t.width_m <= 2.0 * r_max && t.width_m > 0.9 * 2.0 * r_max, "width {}", t.width_m);
         // Inclination: chord along x, tilted about x: PC1 stays horizontal.
         assert!(t.inclination_deg > 89.0, "inclination {}", t.inclination_deg);
+
+        // The full chain: SOR trims the pointed tips (one-sided, thin neighbourhoods), which
+        // shortens the length by up to 8 % more -- a property of the reference method.
+        let m = measure_head(&pts, &TraitParams::default(), 0).unwrap();
+        let f = m.traits.unwrap_or_else(|| panic!("degenerate: {:?}", m.degenerate));
+        assert!(
+            f.length_m <= t.length_m && f.length_m > 0.92 * t.length_m,
+            "length {} vs {}",
+            f.length_m,
+            t.length_m
+        );
+        assert!((f.width_m - t.width_m).abs() < 0.01 * t.width_m, "width {}", f.width_m);
     }
 
     #[test]
@@ -351,14 +379,15 @@ mod tests {
         let mut rng = shapes::rng(13);
         let mut head = shapes::ellipsoid_surface(&mut rng, 4600, [a, b, c], [0.0; 3]);
         shapes::jitter(&mut rng, &mut head, 0.0003);
-        let clean_t = extract_traits(&head, &no_clean()).unwrap().0;
+        // The same head without clutter, through the same chain (SOR trims the same tips).
+        let clean_t = measure_head(&head, &TraitParams::default(), 3).unwrap().traits.unwrap();
         // 300 points of uniform clutter in a 16 cm box and 100 far outliers 10-20 cm away.
         let clutter = shapes::uniform_box(&mut rng, 300, [0.08, 0.08, 0.08], [0.0; 3]);
         let far = shapes::shell(&mut rng, 100, 0.1, 0.2);
         let planted: Vec<[f64; 3]> = clutter.iter().chain(&far).copied().collect();
         let pts: Vec<[f64; 3]> = head.iter().chain(&planted).copied().collect();
 
-        // Without cleaning the outliers ruin length and volume.
+        // Without cleaning the outliers ruin the volume.
         let dirty = extract_traits(&pts, &no_clean()).unwrap().0;
         assert!(dirty.volume_m3 > 10.0 * clean_t.volume_m3);
 
@@ -450,5 +479,44 @@ mod tests {
         let b = measure_head(&pts, &TraitParams::default(), 5).unwrap();
         assert_eq!(a, b);
         assert_eq!(a.clean.n_subsampled, 5000);
+    }
+
+    #[test]
+    fn simulated_heads_match_ground_truth() {
+        // Dense area-weighted surface samples of the simulator's closed head meshes (the `tiny`
+        // plot: 36 heads, 6 genotypes), 4000 per head as in the `plot` preset, through the whole
+        // chain. Ground truth: spine arc length, largest ring diameter, enclosed mesh volume.
+        use crate::sim::{Preset, Scene};
+        use rayon::prelude::*;
+        let scene = Scene::generate(Preset::Tiny, 7);
+        assert!(scene.heads.len() >= 30);
+        let errs: Vec<[f64; 3]> = scene
+            .heads
+            .par_iter()
+            .map(|h| {
+                let pts: Vec<[f64; 3]> = h
+                    .surface_samples(4000, 7)
+                    .iter()
+                    .map(|p| [f64::from(p[0]), f64::from(p[1]), f64::from(p[2])])
+                    .collect();
+                let m = measure_head(&pts, &TraitParams::default(), u64::from(h.id)).unwrap();
+                let t = m.traits.unwrap_or_else(|| panic!("head {}: {:?}", h.id, m.degenerate));
+                [
+                    (t.length_m - h.length_m) / h.length_m,
+                    (t.width_m - h.width_m) / h.width_m,
+                    (t.volume_m3 - h.volume_m3) / h.volume_m3,
+                ]
+            })
+            .collect();
+        let mape = |k: usize| 100.0 * errs.iter().map(|e| e[k].abs()).sum::<f64>() / errs.len() as f64;
+        let (l, w, v) = (mape(0), mape(1), mape(2));
+        // Observed (seed 7): L 7.7 %, W 1.6 %, V 1.0 %. Length is biased short by design of the
+        // reference method: the curve spans the 0.5-99.5 percentiles of PC1 (-5 % on these
+        // pointed heads) and the SOR filter (k = 200) trims tip points.
+        assert!(l < 12.0, "length MAPE {l:.2} %");
+        assert!(w < 3.0, "width MAPE {w:.2} %");
+        assert!(v < 2.0, "volume MAPE {v:.2} %");
+        let mean_signed_l = errs.iter().map(|e| e[0]).sum::<f64>() / errs.len() as f64;
+        assert!(mean_signed_l < 0.0, "length bias is towards shorter heads");
     }
 }

@@ -301,7 +301,8 @@ mod tests {
         let s = Spine::bent(Vector3::zeros(), Vector3::z(), Vector3::x(), 0.08, 0.0, 1.0, 9);
         assert!((s.curvature() - 1.0).abs() < 1e-12);
         assert!(s.inclination_deg().abs() < 1e-9);
-        let tilted = Spine::bent(Vector3::zeros(), Vector3::new(1.0, 0.0, 1.0), Vector3::y(), 0.08, 0.0, 1.0, 9);
+        let tilted =
+            Spine::bent(Vector3::zeros(), Vector3::new(1.0, 0.0, 1.0), Vector3::y(), 0.08, 0.0, 1.0, 9);
         assert!((tilted.inclination_deg() - 45.0).abs() < 1e-9);
     }
 

@@ -79,7 +79,7 @@ impl ScreenTri {
             w.swap(1, 2);
             area2 = -area2;
         }
-        if !(area2 > 1e-12) {
+        if area2.is_nan() || area2 <= 1e-12 {
             return None;
         }
         let mut top_left = [false; 3];
@@ -94,7 +94,8 @@ impl ScreenTri {
         let ys = [p[0][1], p[1][1], p[2][1]];
         let min = |v: [f64; 3]| v[0].min(v[1]).min(v[2]);
         let max = |v: [f64; 3]| v[0].max(v[1]).max(v[2]);
-        let bbox = [min(xs).floor() as i64, min(ys).floor() as i64, max(xs).floor() as i64, max(ys).floor() as i64];
+        let bbox =
+            [min(xs).floor() as i64, min(ys).floor() as i64, max(xs).floor() as i64, max(ys).floor() as i64];
         Some((
             ScreenTri { p, w, inv_area2: 1.0 / area2, top_left, mesh, tri, swapped, clip: NO_CLIP, bbox },
             swapped,
@@ -188,7 +189,9 @@ pub(crate) fn project(meshes: &[&TriMesh], view: &View) -> Projected {
             let n_front = c.iter().filter(|v| v.z >= ZNEAR).count();
             if n_front == 3 {
                 let p = [to_screen(&c[0]), to_screen(&c[1]), to_screen(&c[2])];
-                if let Some((st, _)) = ScreenTri::new(p, [1.0 / c[0].z, 1.0 / c[1].z, 1.0 / c[2].z], mi as u32, ti as u32) {
+                if let Some((st, _)) =
+                    ScreenTri::new(p, [1.0 / c[0].z, 1.0 / c[1].z, 1.0 / c[2].z], mi as u32, ti as u32)
+                {
                     out.tris.push(st);
                 }
             } else if n_front > 0 {
@@ -227,7 +230,8 @@ fn clip_near(c: &[Vector3<f64>; 3]) -> Vec<([Vector3<f64>; 3], [[f64; 3]; 3])> {
         if ina != inb {
             let t = (ZNEAR - a.z) / (b.z - a.z);
             let p = a + (b - a) * t;
-            let bary = [ba[0] + (bb[0] - ba[0]) * t, ba[1] + (bb[1] - ba[1]) * t, ba[2] + (bb[2] - ba[2]) * t];
+            let bary =
+                [ba[0] + (bb[0] - ba[0]) * t, ba[1] + (bb[1] - ba[1]) * t, ba[2] + (bb[2] - ba[2]) * t];
             poly.push((Vector3::new(p.x, p.y, ZNEAR), bary));
         }
     }
@@ -244,7 +248,12 @@ pub(crate) struct Bins {
 }
 
 /// Bins triangles (indices into `tris`) into [`TILE`]-sized tiles of a `width x height` image.
-pub(crate) fn bin(tris: &[ScreenTri], indices: impl Iterator<Item = usize>, width: usize, height: usize) -> Bins {
+pub(crate) fn bin(
+    tris: &[ScreenTri],
+    indices: impl Iterator<Item = usize>,
+    width: usize,
+    height: usize,
+) -> Bins {
     let tiles_x = width.div_ceil(TILE);
     let tiles_y = height.div_ceil(TILE);
     let mut bins = vec![Vec::new(); tiles_x * tiles_y];
@@ -310,7 +319,15 @@ impl TileBuffer {
 
 /// Rasterizes the triangles `bin` (indices into `tris`) into the tile at `(x0, y0)` of size
 /// `w x h` with perspective depth and all samples.
-pub(crate) fn raster_tile(tris: &[ScreenTri], bin: &[u32], x0: usize, y0: usize, w: usize, h: usize, buf: &mut TileBuffer) {
+pub(crate) fn raster_tile(
+    tris: &[ScreenTri],
+    bin: &[u32],
+    x0: usize,
+    y0: usize,
+    w: usize,
+    h: usize,
+    buf: &mut TileBuffer,
+) {
     buf.reset(x0, y0, w, h);
     let (tx1, ty1) = ((x0 + w) as i64 - 1, (y0 + h) as i64 - 1);
     for &ti in bin {
@@ -337,26 +354,30 @@ pub(crate) fn raster_tile(tris: &[ScreenTri], bin: &[u32], x0: usize, y0: usize,
     }
 }
 
+/// Margin in pixels around the image within which silhouettes are counted.
+pub(crate) const SILHOUETTE_MARGIN: i64 = 1024;
+
 /// Number of pixels whose centre is covered by at least one of `tris[range]`, counted over the
-/// triangles' own bounding box (also outside the image).
-pub(crate) fn centre_coverage(tris: &[ScreenTri], range: Range<usize>) -> u64 {
+/// triangles' own bounding box, also outside a `width x height` image up to
+/// [`SILHOUETTE_MARGIN`] pixels beyond its border.
+pub(crate) fn centre_coverage(tris: &[ScreenTri], range: Range<usize>, width: usize, height: usize) -> u64 {
     let sel = &tris[range];
     let Some(first) = sel.first() else { return 0 };
     let mut b = first.bbox;
     for t in sel {
         b = [b[0].min(t.bbox[0]), b[1].min(t.bbox[1]), b[2].max(t.bbox[2]), b[3].max(t.bbox[3])];
     }
-    let w = (b[2] - b[0] + 1) as usize;
-    let h = (b[3] - b[1] + 1) as usize;
-    // A head spans at most a few hundred pixels even at full resolution; refuse absurd boxes
-    // (geometry grazing the near plane) rather than allocating them.
-    if w.saturating_mul(h) > 64 << 20 {
+    let m = SILHOUETTE_MARGIN;
+    let b = [b[0].max(-m), b[1].max(-m), b[2].min(width as i64 + m), b[3].min(height as i64 + m)];
+    if b[2] < b[0] || b[3] < b[1] {
         return 0;
     }
+    let w = (b[2] - b[0] + 1) as usize;
+    let h = (b[3] - b[1] + 1) as usize;
     let mut hit = vec![false; w * h];
     for t in sel {
-        for py in t.bbox[1]..=t.bbox[3] {
-            for px in t.bbox[0]..=t.bbox[2] {
+        for py in t.bbox[1].max(b[1])..=t.bbox[3].min(b[3]) {
+            for px in t.bbox[0].max(b[0])..=t.bbox[2].min(b[2]) {
                 let q = [px as f64 + 0.5, py as f64 + 0.5];
                 if t.inside(q).is_some() {
                     hit[(py - b[1]) as usize * w + (px - b[0]) as usize] = true;
@@ -377,7 +398,15 @@ mod tests {
             name: "t".into(),
             camera: 1,
             position: 1,
-            intrinsics: Intrinsics { width: w, height: h, fx: 100.0, fy: 100.0, cx: w as f64 / 2.0, cy: h as f64 / 2.0, dist: [0.0; 5] },
+            intrinsics: Intrinsics {
+                width: w,
+                height: h,
+                fx: 100.0,
+                fy: 100.0,
+                cx: w as f64 / 2.0,
+                cy: h as f64 / 2.0,
+                dist: [0.0; 5],
+            },
             pose: Pose::identity(),
         }
     }
@@ -422,7 +451,11 @@ mod tests {
         // A triangle reaching behind the camera: the part in front still rasterizes, and the
         // source barycentrics of clipped corners reproduce camera-space positions.
         let m = TriMesh {
-            vertices: vec![Vector3::new(-1.0, -1.0, 2.0), Vector3::new(1.0, -1.0, 2.0), Vector3::new(0.0, 1.0, -1.0)],
+            vertices: vec![
+                Vector3::new(-1.0, -1.0, 2.0),
+                Vector3::new(1.0, -1.0, 2.0),
+                Vector3::new(0.0, 1.0, -1.0),
+            ],
             triangles: vec![[0, 1, 2]],
         };
         let v = view(64, 64);
@@ -451,7 +484,10 @@ mod tests {
         // inside (2, 62) -> exactly 60 x 60.
         let m = quad(1.0, 0.3);
         let p = project(&[&m], &view(64, 64));
-        assert_eq!(centre_coverage(&p.tris, p.ranges[0].clone()), 3600);
+        assert_eq!(centre_coverage(&p.tris, p.ranges[0].clone(), 64, 64), 3600);
+        // Counted beyond the image border too: the same square seen by a 16 x 16 image.
+        let p = project(&[&m], &view(16, 16));
+        assert_eq!(centre_coverage(&p.tris, p.ranges[0].clone(), 16, 16), 3600);
     }
 
     #[test]

@@ -2,8 +2,9 @@
 //!
 //! Pipeline per view: project every mesh (near-plane clipping), bin triangles into 32 x 32 px
 //! tiles, rasterize each tile into a 9-sample z-buffer (edge functions, top-left rule), shade
-//! every sample (procedural texture, sun with shadow map, sky with canopy occlusion), average the
-//! samples (anti-aliasing), then apply the sensor (vignetting, shot and read noise, sRGB, 8 bit).
+//! each triangle covering a pixel once at the centroid of its samples (MSAA: procedural texture,
+//! sun with shadow map, sky with canopy occlusion), weight it by its sample coverage
+//! (anti-aliasing), then apply the sensor (vignetting, shot and read noise, sRGB, 8 bit).
 //! Bands of tile rows run in parallel on rayon; each tile's noise comes from its own
 //! `ChaCha8Rng` seeded by `(seed, view name, tile index)` and drawn in pixel order, so images
 //! are byte-identical whatever the scheduling.
@@ -23,7 +24,9 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use rayon::prelude::*;
 
-use super::raster::{bin, centre_coverage, project, raster_tile, TileBuffer, EMPTY, N_SAMPLES, SAMPLES, TILE};
+use super::raster::{
+    bin, centre_coverage, project, raster_tile, Projected, TileBuffer, EMPTY, N_SAMPLES, SAMPLES, TILE,
+};
 use super::scene::{stream, Scene, SceneMesh};
 use super::shade::{encode_u8, shade, Sensor, ShadowMap};
 use crate::geometry::View;
@@ -138,6 +141,17 @@ impl<'a> Renderer<'a> {
     pub fn render_with(&self, view: &View, seed: u64, opts: RenderOptions) -> Render {
         let k = view.intrinsics;
         let (w, h) = (k.width as usize, k.height as usize);
+        if w == 0 || h == 0 {
+            return Render {
+                view: view.name.clone(),
+                width: k.width,
+                height: k.height,
+                rgb: RgbImage::new(k.width, k.height),
+                labels: Vec::new(),
+                depth: Vec::new(),
+                visibility: Vec::new(),
+            };
+        }
         let tri_meshes: Vec<_> = self.meshes.iter().map(|m| &m.mesh).collect();
         let proj = project(&tri_meshes, view);
         let bins = bin(&proj.tris, 0..proj.tris.len(), w, h);
@@ -166,18 +180,42 @@ impl<'a> Renderer<'a> {
                     for y in 0..rows {
                         for x in 0..tw {
                             let (px, py) = (x0 + x, y0 + y);
-                            let mut acc = [0.0f32; 3];
+                            // Group the samples by triangle (MSAA): each triangle is shaded
+                            // once, at the centroid of its samples, weighted by their count.
+                            let mut groups = [(EMPTY, 0u32, 0.0f64, 0.0f64); N_SAMPLES];
+                            let mut n_groups = 0;
                             for (s, off) in SAMPLES.iter().enumerate() {
                                 let ti = buf.tri[buf.at(x, y, s)];
                                 if ti == EMPTY {
                                     continue;
                                 }
+                                let g = match groups[..n_groups].iter().position(|g| g.0 == ti) {
+                                    Some(g) => g,
+                                    None => {
+                                        groups[n_groups].0 = ti;
+                                        n_groups += 1;
+                                        n_groups - 1
+                                    }
+                                };
+                                groups[g].1 += 1;
+                                groups[g].2 += off[0];
+                                groups[g].3 += off[1];
+                            }
+                            let mut acc = [0.0f32; 3];
+                            for &(ti, count, sx, sy) in &groups[..n_groups] {
                                 let t = &proj.tris[ti as usize];
-                                let l = t.bary([px as f64 + off[0], py as f64 + off[1]]);
-                                let b = t.source_bary(&l, &proj.clip);
-                                let c = shade(self.meshes[t.mesh as usize], t.tri as usize, b, &eye, light, shadow);
+                                let q = [px as f64 + sx / count as f64, py as f64 + sy / count as f64];
+                                let b = t.source_bary(&t.bary(q), &proj.clip);
+                                let c = shade(
+                                    self.meshes[t.mesh as usize],
+                                    t.tri as usize,
+                                    b,
+                                    &eye,
+                                    light,
+                                    shadow,
+                                );
                                 for c2 in 0..3 {
-                                    acc[c2] += c[c2];
+                                    acc[c2] += c[c2] * count as f32;
                                 }
                             }
                             let i = y * w + px;
@@ -197,7 +235,9 @@ impl<'a> Renderer<'a> {
                                 let v = acc[c2] * gain;
                                 let n: f32 = StandardNormal.sample(&mut rng);
                                 let v = if opts.noise {
-                                    let sigma = (sensor.read_sigma * sensor.read_sigma + sensor.shot_gain * v.max(0.0)).sqrt();
+                                    let sigma = (sensor.read_sigma * sensor.read_sigma
+                                        + sensor.shot_gain * v.max(0.0))
+                                    .sqrt();
                                     v + sigma * n
                                 } else {
                                     v
@@ -208,12 +248,19 @@ impl<'a> Renderer<'a> {
                     }
                 }
             });
-        let visibility = self.visibility(&proj, &labels);
-        let rgb = RgbImage::from_raw(k.width, k.height, rgb).unwrap_or_else(|| RgbImage::new(k.width, k.height));
+        let visibility = self.visibility(&proj, &labels, w, h);
+        let rgb =
+            RgbImage::from_raw(k.width, k.height, rgb).unwrap_or_else(|| RgbImage::new(k.width, k.height));
         Render { view: view.name.clone(), width: k.width, height: k.height, rgb, labels, depth, visibility }
     }
 
-    fn visibility(&self, proj: &super::raster::Projected, labels: &[u32]) -> Vec<HeadVisibility> {
+    fn visibility(
+        &self,
+        proj: &Projected,
+        labels: &[u32],
+        width: usize,
+        height: usize,
+    ) -> Vec<HeadVisibility> {
         let heads = &self.scene.heads;
         let mut visible = vec![0u64; heads.len() + 1];
         for &l in labels {
@@ -227,7 +274,7 @@ impl<'a> Renderer<'a> {
             .map(|i| HeadVisibility {
                 id: heads[i].id,
                 visible_px: visible.get(heads[i].id as usize).copied().unwrap_or(0),
-                silhouette_px: centre_coverage(&proj.tris, proj.ranges[i].clone()),
+                silhouette_px: centre_coverage(&proj.tris, proj.ranges[i].clone(), width, height),
             })
             .collect()
     }
@@ -265,7 +312,15 @@ mod tests {
             name: "test".into(),
             camera: 1,
             position: 1,
-            intrinsics: Intrinsics { width: w, height: h, fx: f, fy: f, cx: w as f64 / 2.0, cy: h as f64 / 2.0, dist: [0.0; 5] },
+            intrinsics: Intrinsics {
+                width: w,
+                height: h,
+                fx: f,
+                fy: f,
+                cx: w as f64 / 2.0,
+                cy: h as f64 / 2.0,
+                dist: [0.0; 5],
+            },
             pose,
         }
     }
@@ -307,7 +362,10 @@ mod tests {
             let cz2 = cam_centre.z * cam_centre.z;
             let area = std::f64::consts::PI * f * f * r * r * (d2 - r * r).sqrt() / (cz2 - r * r).powf(1.5);
             let rel = (count - area) / area;
-            assert!(rel.abs() < 0.01, "sphere at {cam_centre:?}: {count} px vs {area:.1} analytic ({rel:+.4})");
+            assert!(
+                rel.abs() < 0.01,
+                "sphere at {cam_centre:?}: {count} px vs {area:.1} analytic ({rel:+.4})"
+            );
         }
     }
 
@@ -450,7 +508,10 @@ mod tests {
         let b = r.render(&views[5], 3);
         assert_eq!(a.rgb.as_raw(), b.rgb.as_raw());
         assert_eq!(a.labels, b.labels);
-        assert_eq!(a.depth.iter().map(|d| d.to_bits()).collect::<Vec<_>>(), b.depth.iter().map(|d| d.to_bits()).collect::<Vec<_>>());
+        assert_eq!(
+            a.depth.iter().map(|d| d.to_bits()).collect::<Vec<_>>(),
+            b.depth.iter().map(|d| d.to_bits()).collect::<Vec<_>>()
+        );
         assert_eq!(a.visibility, b.visibility);
         // Another seed changes the sensor noise only.
         let c = r.render(&views[5], 4);

@@ -179,7 +179,11 @@ mod tests {
             let n = 40;
             for i in 0..n {
                 for j in 0..n {
-                    let p = Vector3::new((i as f64 + 0.5) / n as f64, 1.5 * (j as f64 + 0.5) / n as f64, AIM_HEIGHT);
+                    let p = Vector3::new(
+                        (i as f64 + 0.5) / n as f64,
+                        1.5 * (j as f64 + 0.5) / n as f64,
+                        AIM_HEIGHT,
+                    );
                     if let Some([u, w]) = k.project(&v.pose.world_to_cam(&p)) {
                         if u >= 0.0 && w >= 0.0 && u < k.width as f64 && w < k.height as f64 {
                             inside += 1;

@@ -310,9 +310,9 @@ impl Capsules {
             return false;
         }
         let limit = self.radius + other.radius + margin;
-        self.points.windows(2).any(|a| {
-            other.points.windows(2).any(|b| segment_distance(&a[0], &a[1], &b[0], &b[1]) < limit)
-        })
+        self.points
+            .windows(2)
+            .any(|a| other.points.windows(2).any(|b| segment_distance(&a[0], &a[1], &b[0], &b[1]) < limit))
     }
 }
 
@@ -358,9 +358,14 @@ fn leaf(
         params.iter().map(|&t| width * (PI * (0.12 + 0.88 * t)).sin().max(0.0).powf(0.6)).collect();
     let lateral: Vec<Vector3<f64>> = (0..n)
         .map(|i| {
-            let t = if i + 1 < n { spine.points[i + 1] - spine.points[i] } else { spine.points[i] - spine.points[i - 1] };
+            let t = if i + 1 < n {
+                spine.points[i + 1] - spine.points[i]
+            } else {
+                spine.points[i] - spine.points[i - 1]
+            };
             let t = t.normalize();
-            let a = nalgebra::Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(t), twist * params[i]);
+            let a =
+                nalgebra::Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(t), twist * params[i]);
             (a * axis).normalize()
         })
         .collect();
@@ -398,7 +403,8 @@ impl Scene {
             for i in 0..n {
                 let mut placed = None;
                 for _attempt in 0..40 {
-                    let y = ((i as f64 + 0.5 + rng.gen_range(-0.45..0.45)) * py / n as f64).clamp(0.03, py - 0.03);
+                    let y = ((i as f64 + 0.5 + rng.gen_range(-0.45..0.45)) * py / n as f64)
+                        .clamp(0.03, py - 0.03);
                     let stem_base = Vector3::new(xc + clipped_normal(&mut rng, 0.0, 0.012, 2.5), y, 0.0);
                     let top = Vector3::new(
                         xc + clipped_normal(&mut rng, 0.0, 0.025, 2.2),
@@ -407,14 +413,17 @@ impl Scene {
                     );
                     let length = 0.01 * clipped_normal(&mut rng, g.length_cm.0, g.length_cm.1, 2.5);
                     let width = 0.01 * clipped_normal(&mut rng, g.width_cm.0, g.width_cm.1, 2.5);
-                    let tilt = clipped_normal(&mut rng, g.tilt_deg.0, g.tilt_deg.1, 2.5).clamp(0.0, 60.0).to_radians();
+                    let tilt = clipped_normal(&mut rng, g.tilt_deg.0, g.tilt_deg.1, 2.5)
+                        .clamp(0.0, 60.0)
+                        .to_radians();
                     let phi = rng.gen_range(0.0..TAU);
                     let h = horizontal(phi);
                     let dir = h * tilt.sin() + Vector3::z() * tilt.cos();
                     let bend = g.bend_rad * rng.gen_range(0.4..1.6);
                     let exponent = rng.gen_range(1.0..2.2);
                     let warp = rng.gen_range(0.9..1.1);
-                    let spine = Spine::bent(top, dir, Vector3::z().cross(&h), length, bend, exponent, SPINE_POINTS);
+                    let spine =
+                        Spine::bent(top, dir, Vector3::z().cross(&h), length, bend, exponent, SPINE_POINTS);
                     let cap = Capsules::new(&spine, 0.5 * width);
                     if capsules.iter().any(|c| c.too_close(&cap, 0.002)) {
                         continue;
@@ -422,9 +431,12 @@ impl Scene {
                     placed = Some((stem_base, top, dir, spine, cap, width, warp, length, phi));
                     break;
                 }
-                let Some((stem_base, top, dir, spine, cap, width, warp, length, phi)) = placed else { continue };
+                let Some((stem_base, top, dir, spine, cap, width, warp, length, phi)) = placed else {
+                    continue;
+                };
                 let id = heads.len() as u32 + 1;
-                let (organ, radii) = spindle(&spine, head_profile(width, g.profile_exponent, warp), HEAD_SEGMENTS);
+                let (organ, radii) =
+                    spindle(&spine, head_profile(width, g.profile_exponent, warp), HEAD_SEGMENTS);
                 let shade = rng.gen_range(0.85..1.12) as f32;
                 let mut surface = SceneMesh::new(organ, Material::Head, id, scale(g.head_albedo, shade));
                 // Tips and bases a little paler, like drying glumes.
@@ -449,14 +461,16 @@ impl Scene {
                     [0.2, 0.32, 0.08],
                 );
                 for (a, uv) in stem.albedo.iter_mut().zip(&stem.uv) {
-                    *a = mix(*a, [0.45, 0.42, 0.18], (uv[0] as f32).powi(3));
+                    *a = mix(*a, [0.45, 0.42, 0.18], uv[0].powi(3));
                 }
                 clutter.push(stem);
                 for k in 0..params.leaves_per_tiller {
-                    let frac = if k == 0 { rng_leaf.gen_range(0.62..0.8) } else { rng_leaf.gen_range(0.3..0.6) };
+                    let frac =
+                        if k == 0 { rng_leaf.gen_range(0.62..0.8) } else { rng_leaf.gen_range(0.3..0.6) };
                     let base = bezier(stem_base, ctrl, top, 40)[(frac * 39.0) as usize];
-                    let senescence = if k == 0 { rng_leaf.gen_range(0.0..0.25) } else { rng_leaf.gen_range(0.1..0.7) };
-                    let albedo = mix([0.07, 0.19, 0.035], [0.34, 0.29, 0.10], senescence as f32);
+                    let senescence =
+                        if k == 0 { rng_leaf.gen_range(0.0..0.25) } else { rng_leaf.gen_range(0.1..0.7) };
+                    let albedo = mix([0.075, 0.17, 0.045], [0.34, 0.29, 0.10], senescence as f32);
                     clutter.push(leaf(
                         base,
                         rng_leaf.gen_range(0.0..TAU),
@@ -496,7 +510,7 @@ impl Scene {
                     rng_leaf.gen_range(0.03..0.45),
                 );
                 let senescence = rng_leaf.gen_range(0.0..1.0f32).powf(0.7);
-                let albedo = mix([0.07, 0.18, 0.035], [0.33, 0.27, 0.10], senescence);
+                let albedo = mix([0.075, 0.165, 0.045], [0.33, 0.27, 0.10], senescence);
                 clutter.push(leaf(
                     base,
                     rng_leaf.gen_range(0.0..TAU),
@@ -587,7 +601,10 @@ fn awns_mesh(
         let tan = (pts[i + 1] - pts[i - 1]).normalize();
         let sign = if s % 2 == 0 { 1.0 } else { -1.0 };
         let radial = (side - tan * tan.dot(&side)).normalize() * sign;
-        let radial = nalgebra::Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(tan), rng.gen_range(-0.4..0.4)) * radial;
+        let radial = nalgebra::Rotation3::from_axis_angle(
+            &nalgebra::Unit::new_normalize(tan),
+            rng.gen_range(-0.4..0.4),
+        ) * radial;
         let r = radii.get(i - 1).copied().unwrap_or(0.0);
         let root = pts[i] + radial * (0.8 * r);
         let spread = (0.45 - 0.3 * t) * rng.gen_range(0.7..1.3);
@@ -614,7 +631,8 @@ fn soil(px: f64, py: f64, rng: &mut ChaCha8Rng) -> SceneMesh {
     let (x0, y0) = (-margin, -margin);
     let nx = ((px + 2.0 * margin) / cell).ceil() as u32;
     let ny = ((py + 2.0 * margin) / cell).ceil() as u32;
-    let phases: [f64; 4] = [rng.gen_range(0.0..TAU), rng.gen_range(0.0..TAU), rng.gen_range(0.0..TAU), rng.gen_range(0.0..TAU)];
+    let phases: [f64; 4] =
+        [rng.gen_range(0.0..TAU), rng.gen_range(0.0..TAU), rng.gen_range(0.0..TAU), rng.gen_range(0.0..TAU)];
     let mut mesh = TriMesh::default();
     let mut uv = Vec::new();
     let mut albedo = Vec::new();
@@ -709,7 +727,12 @@ mod tests {
             // The volume lies between those of the inscribed and circumscribed cylinders' bounds:
             // below a cylinder of the same length and width, above 20 % of it.
             let cyl = PI * (0.5 * h.width_m).powi(2) * h.length_m;
-            assert!(h.volume_m3 < cyl && h.volume_m3 > 0.2 * cyl, "volume {} vs cylinder {}", h.volume_m3, cyl);
+            assert!(
+                h.volume_m3 < cyl && h.volume_m3 > 0.2 * cyl,
+                "volume {} vs cylinder {}",
+                h.volume_m3,
+                cyl
+            );
             // The solid centroid is inside the head's bounds, near the spine middle.
             let (lo, hi) = h.surface.mesh.bounds().unwrap();
             assert!((0..3).all(|k| h.centre[k] >= lo[k] && h.centre[k] <= hi[k]));
@@ -747,7 +770,8 @@ mod tests {
         let a = Scene::generate(Preset::Tiny, 9);
         let b = Scene::generate(Preset::Tiny, 9);
         let c = Scene::generate(Preset::Tiny, 10);
-        let key = |s: &Scene| s.heads.iter().map(|h| (h.length_m, h.width_m, h.volume_m3)).collect::<Vec<_>>();
+        let key =
+            |s: &Scene| s.heads.iter().map(|h| (h.length_m, h.width_m, h.volume_m3)).collect::<Vec<_>>();
         assert_eq!(key(&a), key(&b));
         assert_eq!(a.clutter.len(), b.clutter.len());
         assert_ne!(key(&a), key(&c));

@@ -8,18 +8,18 @@ use rayon::prelude::*;
 use super::raster::{bin, ScreenTri, TILE};
 use super::scene::{Lighting, Material, SceneMesh};
 
-/// Integer lattice hash to `[0, 1)`.
+/// Integer lattice hash to `[0, 1)` (each coordinate mixed in turn, so lattice axes do not
+/// correlate).
 #[inline]
 fn hash3(x: i32, y: i32, z: i32, salt: u32) -> f32 {
-    let mut h = (x as u32).wrapping_mul(0x8da6_b343)
-        ^ (y as u32).wrapping_mul(0xd816_3841)
-        ^ (z as u32).wrapping_mul(0xcb1a_b31f)
-        ^ salt.wrapping_mul(0x1656_67b1);
-    h ^= h >> 16;
-    h = h.wrapping_mul(0x7feb_352d);
-    h ^= h >> 15;
-    h = h.wrapping_mul(0x846c_a68b);
-    h ^= h >> 16;
+    let mut h = salt.wrapping_mul(0x9e37_79b9) ^ 0x85eb_ca6b;
+    for v in [x as u32, y as u32, z as u32] {
+        h ^= v;
+        h = h.wrapping_mul(0x7feb_352d);
+        h ^= h >> 15;
+        h = h.wrapping_mul(0x846c_a68b);
+        h ^= h >> 16;
+    }
     (h >> 8) as f32 / (1u32 << 24) as f32
 }
 
@@ -65,8 +65,8 @@ fn textured(material: Material, base: [f32; 3], uv: [f32; 2], pattern: f32, p: &
             let crumbs = noise_at(p, 180.0, 2);
             let grains = noise_at(p, 700.0, 3);
             let f = 0.45 + 0.35 * clods + 0.3 * crumbs + 0.2 * grains;
-            let stone = ((noise_at(p, 90.0, 4) - 0.78) * 6.0).clamp(0.0, 1.0);
-            mix3(mul3(base, f), [0.42, 0.40, 0.37], stone)
+            let stone = ((noise_at(p, 70.0, 4) - 0.8) * 5.0).clamp(0.0, 1.0);
+            mix3(mul3(base, f), [0.36, 0.34, 0.31], stone)
         }
         Material::Head => {
             // Spikelets alternate on the two sides of the rachis: bumps along u, offset by half
@@ -109,7 +109,13 @@ pub(crate) struct ShadowMap {
 impl ShadowMap {
     /// Renders the depth of `meshes` from the sun over the box `lo..hi` (geometry outside the box
     /// casts no shadow, and points outside it are lit).
-    pub fn build(meshes: &[&SceneMesh], light: &Lighting, lo: Vector3<f64>, hi: Vector3<f64>, size: u32) -> Self {
+    pub fn build(
+        meshes: &[&SceneMesh],
+        light: &Lighting,
+        lo: Vector3<f64>,
+        hi: Vector3<f64>,
+        size: u32,
+    ) -> Self {
         let l = light.sun_dir.normalize();
         let reference = if l.z.abs() < 0.95 { Vector3::z() } else { Vector3::x() };
         let u = l.cross(&reference).normalize();
@@ -130,13 +136,16 @@ impl ShadowMap {
         }
         let size = size.max(16) as usize;
         let texel = (umax[0] - umin[0]).max(umax[1] - umin[1]) / size as f64;
-        let mut map = ShadowMap { u, v, l, origin: umin, texel, size, depth: vec![f32::INFINITY; size * size] };
+        let mut map =
+            ShadowMap { u, v, l, origin: umin, texel, size, depth: vec![f32::INFINITY; size * size] };
         let mut tris = Vec::new();
         for (mi, m) in meshes.iter().enumerate() {
             let proj: Vec<([f64; 2], f64)> = m.mesh.vertices.iter().map(|p| map.to_map(p)).collect();
             for (ti, t) in m.mesh.triangles.iter().enumerate() {
                 let c = [proj[t[0] as usize], proj[t[1] as usize], proj[t[2] as usize]];
-                if let Some(st) = ScreenTri::orthographic(c.map(|c| c.0), c.map(|c| c.1), mi as u32, ti as u32) {
+                if let Some(st) =
+                    ScreenTri::orthographic(c.map(|c| c.0), c.map(|c| c.1), mi as u32, ti as u32)
+                {
                     tris.push(st);
                 }
             }
@@ -238,8 +247,14 @@ pub(crate) fn shade(
     if two_sided && n.dot(&view) < 0.0 {
         n = -n;
     }
-    let f = |k: usize| b[0] as f32 * m.albedo[idx[0]][k] + b[1] as f32 * m.albedo[idx[1]][k] + b[2] as f32 * m.albedo[idx[2]][k];
-    let uvf = |k: usize| b[0] as f32 * m.uv[idx[0]][k] + b[1] as f32 * m.uv[idx[1]][k] + b[2] as f32 * m.uv[idx[2]][k];
+    let f = |k: usize| {
+        b[0] as f32 * m.albedo[idx[0]][k]
+            + b[1] as f32 * m.albedo[idx[1]][k]
+            + b[2] as f32 * m.albedo[idx[2]][k]
+    };
+    let uvf = |k: usize| {
+        b[0] as f32 * m.uv[idx[0]][k] + b[1] as f32 * m.uv[idx[1]][k] + b[2] as f32 * m.uv[idx[2]][k]
+    };
     let albedo = textured(m.material, [f(0), f(1), f(2)], [uvf(0), uvf(1)], m.pattern, &p);
     let l = light.sun_dir;
     let ndl = n.dot(&l);

@@ -42,7 +42,14 @@ impl Default for LearningRates {
     /// scene extent), SH DC 2.5e-3, SH rest 2.5e-3 / 20, opacity 0.05, scaling 5e-3,
     /// rotation 1e-3.
     fn default() -> Self {
-        Self { position: 1.6e-4, sh_dc: 2.5e-3, sh_rest: 2.5e-3 / 20.0, opacity: 0.05, scaling: 5e-3, rotation: 1e-3 }
+        Self {
+            position: 1.6e-4,
+            sh_dc: 2.5e-3,
+            sh_rest: 2.5e-3 / 20.0,
+            opacity: 0.05,
+            scaling: 5e-3,
+            rotation: 1e-3,
+        }
     }
 }
 
@@ -62,27 +69,40 @@ impl AdamState {
 
     /// One Adam update of `params` with `grads`; `lr(i)` is the learning rate of element `i`.
     /// Lengths must match (checked by the callers in this module).
-    pub fn update(&mut self, params: &mut [f32], grads: &[f32], cfg: &AdamConfig, lr: impl Fn(usize) -> f32 + Sync) {
+    pub fn update(
+        &mut self,
+        params: &mut [f32],
+        grads: &[f32],
+        cfg: &AdamConfig,
+        lr: impl Fn(usize) -> f32 + Sync,
+    ) {
         debug_assert!(params.len() == grads.len() && grads.len() == self.m.len());
         self.step += 1;
         let t = self.step as i32;
         let bc1 = 1.0 - cfg.beta1.powi(t);
         let bc2_sqrt = (1.0 - cfg.beta2.powi(t)).sqrt();
         let (b1, b2, eps) = (cfg.beta1, cfg.beta2, cfg.eps);
-        params.par_iter_mut().zip(grads).zip(self.m.par_iter_mut().zip(self.v.par_iter_mut())).enumerate().for_each(
-            |(i, ((p, &g), (m, v)))| {
+        params
+            .par_iter_mut()
+            .zip(grads)
+            .zip(self.m.par_iter_mut().zip(self.v.par_iter_mut()))
+            .enumerate()
+            .for_each(|(i, ((p, &g), (m, v)))| {
                 *m = b1 * *m + (1.0 - b1) * g;
                 *v = b2 * *v + (1.0 - b2) * g * g;
                 let denom = v.sqrt() / bc2_sqrt + eps;
                 *p -= lr(i) / bc1 * *m / denom;
-            },
-        );
+            });
     }
 
     /// New state for a re-indexed buffer of `per` floats per item: item `j` takes the moments of
     /// old item `sources[j]`, or zeros for `None` (a new Gaussian). The step count is kept.
     fn gather(&self, sources: &[Option<u32>], per: usize) -> Self {
-        let mut out = Self { m: Vec::with_capacity(sources.len() * per), v: Vec::with_capacity(sources.len() * per), step: self.step };
+        let mut out = Self {
+            m: Vec::with_capacity(sources.len() * per),
+            v: Vec::with_capacity(sources.len() * per),
+            step: self.step,
+        };
         for s in sources {
             match s {
                 Some(i) => {
@@ -175,7 +195,13 @@ impl GaussianAdam {
         self.log_scales.update(&mut params.log_scales, &grads.log_scales, &cfg, |_| lr.scaling);
         self.rotations.update(&mut params.rotations, &grads.rotations, &cfg, |_| lr.rotation);
         self.opacity_logits.update(&mut params.opacity_logits, &grads.opacity_logits, &cfg, |_| lr.opacity);
-        self.sh.update(&mut params.sh, &grads.sh, &cfg, |i| if i % SH_STRIDE < 3 { lr.sh_dc } else { lr.sh_rest });
+        self.sh.update(&mut params.sh, &grads.sh, &cfg, |i| {
+            if i % SH_STRIDE < 3 {
+                lr.sh_dc
+            } else {
+                lr.sh_rest
+            }
+        });
         Ok(())
     }
 

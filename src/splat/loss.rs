@@ -117,8 +117,11 @@ fn ssim_plane(x: &[f32], y: &[f32], w: usize, h: usize, want_grad: bool) -> (f64
     let exy = blur(&xy, w, h, &win);
     let n = w * h;
     let mut sum = 0.0f64;
-    let (mut g_m, mut g_xx, mut g_xy) =
-        if want_grad { (vec![0.0f32; n], vec![0.0f32; n], vec![0.0f32; n]) } else { (vec![], vec![], vec![]) };
+    let (mut g_m, mut g_xx, mut g_xy) = if want_grad {
+        (vec![0.0f32; n], vec![0.0f32; n], vec![0.0f32; n])
+    } else {
+        (vec![], vec![], vec![])
+    };
     for p in 0..n {
         let (ux, uy) = (mx[p], my[p]);
         let sx = exx[p] - ux * ux;
@@ -160,8 +163,10 @@ pub fn ssim(img: &[f32], target: &[f32], width: u32, height: u32) -> Result<f32,
 /// Mean SSIM accumulated in `f64` (sizes already checked).
 fn ssim_mean(img: &[f32], target: &[f32], width: u32, height: u32) -> f64 {
     let (w, h) = (width as usize, height as usize);
-    let sums: Vec<f64> =
-        (0..3).into_par_iter().map(|c| ssim_plane(&plane(img, c), &plane(target, c), w, h, false).0).collect();
+    let sums: Vec<f64> = (0..3)
+        .into_par_iter()
+        .map(|c| ssim_plane(&plane(img, c), &plane(target, c), w, h, false).0)
+        .collect();
     sums.iter().sum::<f64>() / (3 * w * h) as f64
 }
 

@@ -175,7 +175,12 @@ impl Gaussians {
 
     /// Rotation matrix of Gaussian `i`; `None` for a zero or non-finite quaternion.
     pub fn rotation_matrix(&self, i: usize) -> Option<[[f32; 3]; 3]> {
-        let q = [self.rotations[4 * i], self.rotations[4 * i + 1], self.rotations[4 * i + 2], self.rotations[4 * i + 3]];
+        let q = [
+            self.rotations[4 * i],
+            self.rotations[4 * i + 1],
+            self.rotations[4 * i + 2],
+            self.rotations[4 * i + 3],
+        ];
         normalize_quat(q).map(|(qn, _)| quat_to_rotmat(qn))
     }
 }
@@ -270,7 +275,7 @@ pub fn inverse_sigmoid(y: f32) -> f32 {
 /// norm is (nearly) zero or not finite.
 pub fn normalize_quat(q: [f32; 4]) -> Option<([f32; 4], f32)> {
     let n2 = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3];
-    if !(n2 > 1e-12) || !n2.is_finite() {
+    if !n2.is_finite() || n2 <= 1e-12 {
         return None;
     }
     let n = n2.sqrt();
@@ -294,19 +299,28 @@ pub fn quat_to_rotmat_backward(qn: [f32; 4], norm: f32, v_r: &[[f32; 3]; 3]) -> 
     let g = v_r;
     let vw = 2.0 * (-z * g[0][1] + y * g[0][2] + z * g[1][0] - x * g[1][2] - y * g[2][0] + x * g[2][1]);
     let vx = 2.0
-        * (y * g[0][1] + z * g[0][2] + y * g[1][0] - 2.0 * x * g[1][1] - w * g[1][2] + z * g[2][0] + w * g[2][1]
+        * (y * g[0][1] + z * g[0][2] + y * g[1][0] - 2.0 * x * g[1][1] - w * g[1][2]
+            + z * g[2][0]
+            + w * g[2][1]
             - 2.0 * x * g[2][2]);
     let vy = 2.0
-        * (-2.0 * y * g[0][0] + x * g[0][1] + w * g[0][2] + x * g[1][0] + z * g[1][2] - w * g[2][0] + z * g[2][1]
+        * (-2.0 * y * g[0][0] + x * g[0][1] + w * g[0][2] + x * g[1][0] + z * g[1][2] - w * g[2][0]
+            + z * g[2][1]
             - 2.0 * y * g[2][2]);
     let vz = 2.0
-        * (-2.0 * z * g[0][0] - w * g[0][1] + x * g[0][2] + w * g[1][0] - 2.0 * z * g[1][1] + y * g[1][2]
+        * (-2.0 * z * g[0][0] - w * g[0][1] + x * g[0][2] + w * g[1][0] - 2.0 * z * g[1][1]
+            + y * g[1][2]
             + x * g[2][0]
             + y * g[2][1]);
     let vn = [vw, vx, vy, vz];
     // qn = q / |q|: dL/dq = (vn - qn (qn . vn)) / |q|.
     let dot = qn[0] * vn[0] + qn[1] * vn[1] + qn[2] * vn[2] + qn[3] * vn[3];
-    [(vn[0] - qn[0] * dot) / norm, (vn[1] - qn[1] * dot) / norm, (vn[2] - qn[2] * dot) / norm, (vn[3] - qn[3] * dot) / norm]
+    [
+        (vn[0] - qn[0] * dot) / norm,
+        (vn[1] - qn[1] * dot) / norm,
+        (vn[2] - qn[2] * dot) / norm,
+        (vn[3] - qn[3] * dot) / norm,
+    ]
 }
 
 #[cfg(test)]

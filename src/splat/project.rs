@@ -96,17 +96,23 @@ fn row(cam: &SplatCamera, r: usize) -> [f32; 3] {
     [cam.rotation[3 * r], cam.rotation[3 * r + 1], cam.rotation[3 * r + 2]]
 }
 
-fn forward_one(g: &Gaussians, i: usize, cam: &SplatCamera, opts: &RenderOptions, campos: [f32; 3]) -> Option<Fwd> {
+fn forward_one(
+    g: &Gaussians,
+    i: usize,
+    cam: &SplatCamera,
+    opts: &RenderOptions,
+    campos: [f32; 3],
+) -> Option<Fwd> {
     let p = [g.positions[3 * i], g.positions[3 * i + 1], g.positions[3 * i + 2]];
     if !p.iter().all(|v| v.is_finite()) {
         return None;
     }
     let t = cam.world_to_cam(p);
-    if !(t[2] > opts.near) || !t.iter().all(|v| v.is_finite()) {
+    if !t.iter().all(|v| v.is_finite()) || t[2] <= opts.near {
         return None;
     }
     let opacity = sigmoid(g.opacity_logits[i]);
-    if !(opacity >= opts.alpha_min) || !opacity.is_finite() || opacity <= 0.0 {
+    if !opacity.is_finite() || opacity < opts.alpha_min || opacity <= 0.0 {
         return None;
     }
     let s = g.scale(i);
@@ -164,7 +170,7 @@ fn forward_one(g: &Gaussians, i: usize, cam: &SplatCamera, opts: &RenderOptions,
     let cb = dot3(ts[0], tmat[1]);
     let cc = dot3(ts[1], tmat[1]) + opts.dilation;
     let det = ca * cc - cb * cb;
-    if !(det > MIN_DET) || !det.is_finite() || !ca.is_finite() || !cb.is_finite() || !cc.is_finite() {
+    if ![det, ca, cb, cc].iter().all(|v| v.is_finite()) || det <= MIN_DET || ca <= 0.0 || cc <= 0.0 {
         return None;
     }
     let conic = [cc / det, -cb / det, ca / det];
@@ -286,7 +292,12 @@ pub struct ProjectedGrads {
 
 impl ProjectedGrads {
     pub fn zeros(n: usize) -> Self {
-        Self { means2d: vec![0.0; 2 * n], conics: vec![0.0; 3 * n], colors: vec![0.0; 3 * n], opacities: vec![0.0; n] }
+        Self {
+            means2d: vec![0.0; 2 * n],
+            conics: vec![0.0; 3 * n],
+            colors: vec![0.0; 3 * n],
+            opacities: vec![0.0; n],
+        }
     }
 }
 
@@ -364,7 +375,8 @@ fn backward_one(
             gs2[a][0] * tm[0][2] + gs2[a][1] * tm[1][2],
         ];
         for b in 0..3 {
-            g_t[a][b] = 2.0 * (gt_row[0] * f.sigma[0][b] + gt_row[1] * f.sigma[1][b] + gt_row[2] * f.sigma[2][b]);
+            g_t[a][b] =
+                2.0 * (gt_row[0] * f.sigma[0][b] + gt_row[1] * f.sigma[1][b] + gt_row[2] * f.sigma[2][b]);
         }
     }
     // T = J W: G_J = G_T W^T, i.e. G_J[a][c] = sum_k G_T[a][k] W[c][k].

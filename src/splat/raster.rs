@@ -44,14 +44,28 @@ struct TileBatch {
     cc: Vec<f32>,
     op: Vec<f32>,
     col: Vec<[f32; 3]>,
+    /// `ln(alpha_min / opacity) - SKIP_MARGIN`: below this power, alpha is certainly below
+    /// `alpha_min`, so the exact test can be skipped (a CPU shortcut that changes no result).
+    skip_below: Vec<f32>,
 }
 
+/// Margin (in `power`, i.e. log alpha) of the shortcut test; f32 `exp` is accurate to ~1e-7
+/// relative, so 1e-3 keeps the shortcut strictly inside the region the exact test rejects.
+const SKIP_MARGIN: f32 = 1e-3;
+
 impl TileBatch {
-    fn gather(p: &Projected, isect: &Intersections, t: usize) -> Self {
+    fn gather(p: &Projected, isect: &Intersections, t: usize, alpha_min: f32) -> Self {
         let r = isect.range(t);
         let ids = &isect.gaussian_ids[r];
         let g = |f: &dyn Fn(usize) -> f32| ids.iter().map(|&i| f(i as usize)).collect::<Vec<f32>>();
         Self {
+            skip_below: g(&|i| {
+                if alpha_min > 0.0 {
+                    (alpha_min / p.opacities[i]).ln() - SKIP_MARGIN
+                } else {
+                    f32::NEG_INFINITY
+                }
+            }),
             mx: g(&|i| p.means2d[2 * i]),
             my: g(&|i| p.means2d[2 * i + 1]),
             ca: g(&|i| p.conics[3 * i]),
@@ -82,9 +96,15 @@ impl TileBatch {
 }
 
 /// Stage 5: rasterize every tile (rayon over rows of tiles).
-pub fn rasterize(p: &Projected, isect: &Intersections, grid: &TileGrid, opts: &RenderOptions) -> RasterOutput {
+pub fn rasterize(
+    p: &Projected,
+    isect: &Intersections,
+    grid: &TileGrid,
+    opts: &RenderOptions,
+) -> RasterOutput {
     let (w, h) = (grid.width as usize, grid.height as usize);
-    let mut out = RasterOutput { image: vec![0.0; 3 * w * h], final_t: vec![0.0; w * h], n_contrib: vec![0; w * h] };
+    let mut out =
+        RasterOutput { image: vec![0.0; 3 * w * h], final_t: vec![0.0; w * h], n_contrib: vec![0; w * h] };
     let rows = TILE as usize * w;
     out.image
         .par_chunks_mut(3 * rows)
@@ -94,7 +114,7 @@ pub fn rasterize(p: &Projected, isect: &Intersections, grid: &TileGrid, opts: &R
         .for_each(|(ty, ((img, tr), nc))| {
             for tx in 0..grid.tiles_x {
                 let t = ty as u32 * grid.tiles_x + tx;
-                let batch = TileBatch::gather(p, isect, t as usize);
+                let batch = TileBatch::gather(p, isect, t as usize, opts.alpha_min);
                 let (x0, x1, y0, y1) = grid.tile_pixels(t);
                 for py in y0..y1 {
                     for px in x0..x1 {
@@ -119,7 +139,7 @@ fn composite(b: &TileBatch, px: u32, py: u32, opts: &RenderOptions) -> ([f32; 3]
     let mut last = 0u32;
     for j in 0..b.len() {
         let (_, _, power) = b.power(j, fx, fy);
-        if power > 0.0 {
+        if power > 0.0 || power < b.skip_below[j] {
             continue;
         }
         let alpha = (b.op[j] * power.exp()).min(opts.alpha_max);
@@ -194,7 +214,7 @@ fn tile_backward(
     v_image: &[f32],
     t: usize,
 ) -> Vec<f32> {
-    let b = TileBatch::gather(p, isect, t);
+    let b = TileBatch::gather(p, isect, t, opts.alpha_min);
     let mut acc = vec![0.0f32; GRAD_STRIDE * b.len()];
     if b.len() == 0 {
         return acc;
@@ -215,7 +235,7 @@ fn tile_backward(
             let mut last_color = [0.0f32; 3];
             for j in (0..fwd.n_contrib[pix] as usize).rev() {
                 let (dx, dy, power) = b.power(j, fx, fy);
-                if power > 0.0 {
+                if power > 0.0 || power < b.skip_below[j] {
                     continue;
                 }
                 let g = power.exp();

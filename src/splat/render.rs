@@ -166,3 +166,7 @@ pub fn backward(
     let pg = rasterize_backward(&fwd.projected, &fwd.intersections, &fwd.grid, opts, &fwd.raster, v_image);
     Ok(project_backward(g, cam, opts, &pg))
 }
+
+#[cfg(test)]
+#[path = "render_tests.rs"]
+mod tests;

@@ -124,7 +124,8 @@ pub fn eval_color(degree: u32, sh: &[f32], view_dir: [f32; 3]) -> ([f32; 3], [bo
         }
         let v = s + 0.5;
         clamped[c] = v < 0.0;
-        rgb[c] = v.max(0.0);
+        // Not `max(0)`: a NaN must stay NaN so that projection culls the Gaussian.
+        rgb[c] = if clamped[c] { 0.0 } else { v };
     }
     (rgb, clamped)
 }

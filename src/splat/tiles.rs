@@ -83,7 +83,7 @@ impl TileGrid {
 fn pixel_span(m: f32, e: f32, size: u32) -> Option<(u32, u32)> {
     let lo = (m - e - 0.5).ceil();
     let hi = (m + e - 0.5).floor();
-    if !(hi >= 0.0) || !(lo <= (size - 1) as f32) {
+    if hi.is_nan() || lo.is_nan() || hi < 0.0 || lo > (size - 1) as f32 {
         return None;
     }
     let lo = if lo <= 0.0 { 0 } else { lo as u32 };
@@ -224,7 +224,7 @@ pub fn radix_sort_pairs(keys: &mut Vec<u64>, values: &mut Vec<u32>, key_bits: u3
         for &k in keys.iter() {
             hist[((k >> shift) & 0xff) as usize] += 1;
         }
-        if hist.iter().any(|&h| h == n) {
+        if hist.contains(&n) {
             continue; // every key has the same digit: the pass would not move anything
         }
         let mut offs = [0usize; 256];
@@ -308,7 +308,9 @@ mod tests {
     #[test]
     fn radix_sort_equals_stable_sort() {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
-        for (n, tiles, distinct_depths) in [(0usize, 1u64, 10u32), (1, 1, 10), (1000, 300, 50), (20_000, 4800, 100_000)] {
+        for (n, tiles, distinct_depths) in
+            [(0usize, 1u64, 10u32), (1, 1, 10), (1000, 300, 50), (20_000, 4800, 100_000)]
+        {
             let grid_bits = 32 + (64 - (tiles - 1).leading_zeros());
             let mut keys: Vec<u64> = (0..n)
                 .map(|_| {
@@ -336,7 +338,7 @@ mod tests {
 
     #[test]
     fn tile_ranges_partition_sorted_keys() {
-        let keys: Vec<u64> = vec![(0 << 32) | 5, (0 << 32) | 9, (2 << 32) | 1, (3 << 32) | 1, (3 << 32) | 2];
+        let keys: Vec<u64> = vec![5, 9, (2 << 32) | 1, (3 << 32) | 1, (3 << 32) | 2];
         let r = tile_ranges(&keys, 5);
         assert_eq!(r, vec![0, 2, 0, 0, 2, 3, 3, 5, 0, 0]);
     }
