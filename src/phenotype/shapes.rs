@@ -39,8 +39,9 @@ pub fn ellipsoid_surface(rng: &mut ChaCha8Rng, n: usize, axes: [f64; 3], centre:
 
 /// A bent spindle: a tube around a circular arc of radius `bend_radius` and arc length
 /// `length`, lying in the x-z plane (chord along x, bulging towards +z), with the parabolic
-/// cross-section radius `r(s) = r_max (1 - (2 s / length)^2)` (pointed tips). Points are
-/// uniform by area (density along the arc proportional to r(s)).
+/// cross-section radius `r(s) = r_max (1 - (2 s / length)^2)` (pointed tips). Point density
+/// along the arc is proportional to r(s) and uniform around it (uniform by area up to the
+/// small bend and slope factors of the tube).
 pub fn bent_spindle(
     rng: &mut ChaCha8Rng,
     n: usize,

@@ -435,8 +435,12 @@ mod tests {
         let same = vec![[0.1, 0.2, 0.3]; 50];
         let m = measure_head(&same, &no_clean(), 0).unwrap();
         assert!(matches!(m.degenerate, Some(Degenerate::Coincident { .. })), "{:?}", m.degenerate);
-        // The same inputs through the full cleaning chain never panic either.
-        for pts in [&line, &plane, &same] {
+        // The same inputs through the full cleaning chain never panic either, nor do many
+        // exact duplicates (k-d tree buckets, zero distances in HDBSCAN, MAD = 0 in SOR).
+        let many_same = vec![[0.1, 0.2, 0.3]; 600];
+        let mut two_spots = vec![[0.0, 0.0, 0.0]; 300];
+        two_spots.extend(vec![[0.01, 0.0, 0.0]; 300]);
+        for pts in [&line, &plane, &same, &many_same, &two_spots] {
             let m = measure_head(pts, &p, 0).unwrap();
             assert!(m.traits.is_none() && m.degenerate.is_some(), "{:?}", m.degenerate);
         }

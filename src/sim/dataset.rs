@@ -262,39 +262,3 @@ mod tests {
         assert!(sa.info.heads_seen * 10 >= sa.info.n_heads * 9);
     }
 }
-
-#[cfg(test)]
-mod scratch {
-    #[test]
-    #[ignore]
-    fn scratch_dump() {
-        let preset: super::Preset = std::env::var("SIM_PRESET").unwrap_or("tiny".into()).parse().unwrap();
-        if let Ok(n) = std::env::var("SIM_VIEWS") {
-            let n: usize = n.parse().unwrap();
-            let t = std::time::Instant::now();
-            let scene = super::Scene::generate(preset, 1);
-            eprintln!("generate {:.3}s", t.elapsed().as_secs_f64());
-            let t = std::time::Instant::now();
-            let r = super::Renderer::new(&scene);
-            eprintln!("shadow {:.3}s", t.elapsed().as_secs_f64());
-            let views = super::rig::views(preset, &scene.plot);
-            for v in views.iter().step_by(36 / n) {
-                let t = std::time::Instant::now();
-                let out = r.render(v, 1);
-                eprintln!("{} {:.3}s", v.name, t.elapsed().as_secs_f64());
-                out.rgb.save(format!("/tmp/sim_{preset}_{}.png", v.name)).unwrap();
-            }
-        } else {
-            let out = format!("/tmp/simds_{preset}");
-            let s = super::write_dataset(preset, 1, &out).unwrap();
-            eprintln!("{}", serde_json::to_string_pretty(&s.timings).unwrap());
-            eprintln!("mean render {:.3}", s.timings.mean_render_s());
-            eprintln!(
-                "heads {} seen {} inst {} pts {}",
-                s.info.n_heads, s.info.heads_seen, s.info.visible_instances, s.info.n_points3d
-            );
-        }
-        let status = std::fs::read_to_string("/proc/self/status").unwrap();
-        eprintln!("{}", status.lines().filter(|l| l.starts_with("VmHWM")).collect::<String>());
-    }
-}

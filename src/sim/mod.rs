@@ -2,10 +2,15 @@
 //!
 //! Owns: the presets ([`Preset`]), the procedural plot ([`scene`]: six rows of one genotype
 //! each, heads as closed spindle meshes along bent spines, awns, stems, leaves, soil, lighting),
-//! the simulated 12-camera rig at three positions ([`rig`]), the CPU renderer ([`render`]:
-//! triangle rasterizer with z-buffer, 9-sample anti-aliasing, shadow map, sensor noise, per-pixel
-//! head ids and depth, per-head visibility) and the writer of a complete synthetic dataset with
-//! ground truth ([`write_dataset`]).
+//! the simulated 12-camera rig at three positions ([`rig`]), the CPU renderer ([`mod@render`]:
+//! triangle rasterizer with z-buffer, 9-sample MSAA, shadow map, sensor noise, per-pixel head ids
+//! and depth, per-head visibility) and the writer of a complete synthetic dataset with ground
+//! truth ([`write_dataset`]).
+//!
+//! Typical use: `Scene::generate(preset, seed)`, `rig::views(preset, &scene.plot)`, then a
+//! [`Renderer`] (shares the sun's shadow map between views) and `renderer.render(&view, seed)`,
+//! [`render_masks`] for the ground-truth masks; or [`write_dataset`] for all of it on disk.
+//! The `full` preset is the `plot` scene rendered at the real camera's 3912 x 2960.
 //!
 //! Conventions (DESIGN.md §3): plot frame in metres, X across rows, Y along rows, Z up, soil at
 //! z = 0; cameras in OpenCV axes with world-to-camera poses. Pixel `(i, j)` covers

@@ -704,6 +704,7 @@ mod tests {
         // F(5, ~114) critical value at p = 0.001 is about 4.4; the genotypes differ by far more.
         let fl = anova_f(&lengths);
         let fw = anova_f(&widths);
+        eprintln!("small preset, seed 7: ANOVA F length = {fl:.1}, width = {fw:.1}");
         assert!(fl > 50.0, "length F = {fl}");
         assert!(fw > 20.0, "width F = {fw}");
         // Genotype means lie in the documented ranges.

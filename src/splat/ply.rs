@@ -492,7 +492,7 @@ pub fn read_ply<R: BufRead>(mut r: R) -> Result<PlyData, PlyError> {
     let stride = h.stride;
     let total_bytes = h.vertices.saturating_mul(stride as u64);
     let mut g = Gaussians::default();
-    let cap = h.vertices.min(1 << 20) as usize;
+    let cap = h.vertices.min(1 << 16) as usize; // grows as data arrives; a lying header cannot force a huge allocation
     g.reserve(cap);
     let mut labels: Vec<u32> = Vec::with_capacity(if instance.is_some() { cap } else { 0 });
     const CHUNK: u64 = 4096;

@@ -35,64 +35,58 @@ pub struct RasterOutput {
     pub n_contrib: Vec<u32>,
 }
 
-/// The tile's Gaussians, gathered into local arrays (the GPU's shared-memory batch).
-struct TileBatch {
-    mx: Vec<f32>,
-    my: Vec<f32>,
-    ca: Vec<f32>,
-    cb: Vec<f32>,
-    cc: Vec<f32>,
-    op: Vec<f32>,
-    col: Vec<[f32; 3]>,
+/// One Gaussian of a tile, as the rasterizer reads it (the GPU's shared-memory batch entry).
+#[derive(Clone, Copy)]
+struct Entry {
+    mx: f32,
+    my: f32,
+    ca: f32,
+    cb: f32,
+    cc: f32,
+    op: f32,
     /// `ln(alpha_min / opacity) - SKIP_MARGIN`: below this power, alpha is certainly below
     /// `alpha_min`, so the exact test can be skipped (a CPU shortcut that changes no result).
-    skip_below: Vec<f32>,
+    skip_below: f32,
+    col: [f32; 3],
 }
 
 /// Margin (in `power`, i.e. log alpha) of the shortcut test; f32 `exp` is accurate to ~1e-7
 /// relative, so 1e-3 keeps the shortcut strictly inside the region the exact test rejects.
 const SKIP_MARGIN: f32 = 1e-3;
 
-impl TileBatch {
-    fn gather(p: &Projected, isect: &Intersections, t: usize, alpha_min: f32) -> Self {
-        let r = isect.range(t);
-        let ids = &isect.gaussian_ids[r];
-        let g = |f: &dyn Fn(usize) -> f32| ids.iter().map(|&i| f(i as usize)).collect::<Vec<f32>>();
-        Self {
-            skip_below: g(&|i| {
-                if alpha_min > 0.0 {
-                    (alpha_min / p.opacities[i]).ln() - SKIP_MARGIN
+impl Entry {
+    /// `(dx, dy, power)` at pixel centre `(fx, fy)`.
+    #[inline]
+    fn power(&self, fx: f32, fy: f32) -> (f32, f32, f32) {
+        let dx = self.mx - fx;
+        let dy = self.my - fy;
+        (dx, dy, -0.5 * (self.ca * dx * dx + self.cc * dy * dy) - self.cb * dx * dy)
+    }
+}
+
+/// The tile's Gaussians in depth order.
+fn gather_tile(p: &Projected, isect: &Intersections, t: usize, alpha_min: f32) -> Vec<Entry> {
+    isect.gaussian_ids[isect.range(t)]
+        .iter()
+        .map(|&i| {
+            let i = i as usize;
+            let op = p.opacities[i];
+            Entry {
+                mx: p.means2d[2 * i],
+                my: p.means2d[2 * i + 1],
+                ca: p.conics[3 * i],
+                cb: p.conics[3 * i + 1],
+                cc: p.conics[3 * i + 2],
+                op,
+                skip_below: if alpha_min > 0.0 {
+                    (alpha_min / op).ln() - SKIP_MARGIN
                 } else {
                     f32::NEG_INFINITY
-                }
-            }),
-            mx: g(&|i| p.means2d[2 * i]),
-            my: g(&|i| p.means2d[2 * i + 1]),
-            ca: g(&|i| p.conics[3 * i]),
-            cb: g(&|i| p.conics[3 * i + 1]),
-            cc: g(&|i| p.conics[3 * i + 2]),
-            op: g(&|i| p.opacities[i]),
-            col: ids
-                .iter()
-                .map(|&i| {
-                    let i = i as usize;
-                    [p.colors[3 * i], p.colors[3 * i + 1], p.colors[3 * i + 2]]
-                })
-                .collect(),
-        }
-    }
-
-    fn len(&self) -> usize {
-        self.mx.len()
-    }
-
-    /// `(dx, dy, power)` of entry `j` at pixel centre `(fx, fy)`.
-    #[inline]
-    fn power(&self, j: usize, fx: f32, fy: f32) -> (f32, f32, f32) {
-        let dx = self.mx[j] - fx;
-        let dy = self.my[j] - fy;
-        (dx, dy, -0.5 * (self.ca[j] * dx * dx + self.cc[j] * dy * dy) - self.cb[j] * dx * dy)
-    }
+                },
+                col: [p.colors[3 * i], p.colors[3 * i + 1], p.colors[3 * i + 2]],
+            }
+        })
+        .collect()
 }
 
 /// Stage 5: rasterize every tile (rayon over rows of tiles).
@@ -114,7 +108,7 @@ pub fn rasterize(
         .for_each(|(ty, ((img, tr), nc))| {
             for tx in 0..grid.tiles_x {
                 let t = ty as u32 * grid.tiles_x + tx;
-                let batch = TileBatch::gather(p, isect, t as usize, opts.alpha_min);
+                let batch = gather_tile(p, isect, t as usize, opts.alpha_min);
                 let (x0, x1, y0, y1) = grid.tile_pixels(t);
                 for py in y0..y1 {
                     for px in x0..x1 {
@@ -132,17 +126,17 @@ pub fn rasterize(
 
 /// Front-to-back compositing of one pixel.
 #[inline]
-fn composite(b: &TileBatch, px: u32, py: u32, opts: &RenderOptions) -> ([f32; 3], f32, u32) {
+fn composite(b: &[Entry], px: u32, py: u32, opts: &RenderOptions) -> ([f32; 3], f32, u32) {
     let (fx, fy) = (px as f32 + 0.5, py as f32 + 0.5);
     let mut t = 1.0f32;
     let mut c = [0.0f32; 3];
     let mut last = 0u32;
-    for j in 0..b.len() {
-        let (_, _, power) = b.power(j, fx, fy);
-        if power > 0.0 || power < b.skip_below[j] {
+    for (j, e) in b.iter().enumerate() {
+        let (_, _, power) = e.power(fx, fy);
+        if power > 0.0 || power < e.skip_below {
             continue;
         }
-        let alpha = (b.op[j] * power.exp()).min(opts.alpha_max);
+        let alpha = (e.op * power.exp()).min(opts.alpha_max);
         if alpha < opts.alpha_min {
             continue;
         }
@@ -152,7 +146,7 @@ fn composite(b: &TileBatch, px: u32, py: u32, opts: &RenderOptions) -> ([f32; 3]
         }
         let wgt = alpha * t;
         for ch in 0..3 {
-            c[ch] += b.col[j][ch] * wgt;
+            c[ch] += e.col[ch] * wgt;
         }
         t = next_t;
         last = j as u32 + 1;
@@ -214,9 +208,9 @@ fn tile_backward(
     v_image: &[f32],
     t: usize,
 ) -> Vec<f32> {
-    let b = TileBatch::gather(p, isect, t, opts.alpha_min);
+    let b = gather_tile(p, isect, t, opts.alpha_min);
     let mut acc = vec![0.0f32; GRAD_STRIDE * b.len()];
-    if b.len() == 0 {
+    if b.is_empty() {
         return acc;
     }
     let w = grid.width as usize;
@@ -234,12 +228,13 @@ fn tile_backward(
             let mut last_alpha = 0.0f32;
             let mut last_color = [0.0f32; 3];
             for j in (0..fwd.n_contrib[pix] as usize).rev() {
-                let (dx, dy, power) = b.power(j, fx, fy);
-                if power > 0.0 || power < b.skip_below[j] {
+                let en = &b[j];
+                let (dx, dy, power) = en.power(fx, fy);
+                if power > 0.0 || power < en.skip_below {
                     continue;
                 }
                 let g = power.exp();
-                let raw = b.op[j] * g;
+                let raw = en.op * g;
                 let alpha = raw.min(opts.alpha_max);
                 if alpha < opts.alpha_min {
                     continue;
@@ -247,7 +242,7 @@ fn tile_backward(
                 tr /= 1.0 - alpha;
                 let wgt = alpha * tr;
                 let e = &mut acc[GRAD_STRIDE * j..GRAD_STRIDE * (j + 1)];
-                let col = b.col[j];
+                let col = en.col;
                 let mut v_alpha = 0.0f32;
                 for ch in 0..3 {
                     e[5 + ch] += wgt * vp[ch];
@@ -260,9 +255,9 @@ fn tile_backward(
                 last_color = col;
                 if raw < opts.alpha_max {
                     e[8] += g * v_alpha;
-                    let v_power = b.op[j] * g * v_alpha;
-                    e[0] += -v_power * (b.ca[j] * dx + b.cb[j] * dy);
-                    e[1] += -v_power * (b.cc[j] * dy + b.cb[j] * dx);
+                    let v_power = en.op * g * v_alpha;
+                    e[0] += -v_power * (en.ca * dx + en.cb * dy);
+                    e[1] += -v_power * (en.cc * dy + en.cb * dx);
                     e[2] += -0.5 * v_power * dx * dx;
                     e[3] += -v_power * dx * dy;
                     e[4] += -0.5 * v_power * dy * dy;
