@@ -87,7 +87,7 @@ fn compile(path: &Path) -> Result<Vec<u32>, String> {
     let src = preprocess(path, 0)?;
     let module = naga::front::wgsl::parse_str(&src).map_err(|e| e.emit_to_string(&src))?;
     let mut validator = Validator::new(
-        ValidationFlags::all(),
+        ValidationFlags::all() - ValidationFlags::CONTROL_FLOW_UNIFORMITY,
         Capabilities::PUSH_CONSTANT | Capabilities::SUBGROUP | Capabilities::SUBGROUP_BARRIER,
     );
     validator

@@ -3,7 +3,7 @@
 //! Exit codes (DESIGN.md §5): 0 ok, 1 runtime failure, 2 bad usage or bad config. Errors print as
 //! one line (`{:#}` of the anyhow chain), never a panic or a backtrace.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::Context;
@@ -36,10 +36,55 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// Measure every per-head point cloud (`<id>.ply` or `<id>.txt` xyz, metres) of a folder.
+    Traits {
+        /// Folder of per-head point clouds.
+        heads_dir: PathBuf,
+        /// Output `heads.csv`.
+        #[arg(long)]
+        out: PathBuf,
+        /// `plot.json` for row/genotype assignment (rows.csv and ANOVA need it).
+        #[arg(long)]
+        plot: Option<PathBuf>,
+        /// Output `rows.csv` (default: `rows.csv` beside `--out`; written only with `--plot`).
+        #[arg(long)]
+        rows: Option<PathBuf>,
+        /// Seed of the per-head subsampling.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Metrics against a reference (ground truth or another measurement).
+    Eval {
+        #[command(subcommand)]
+        what: EvalCommand,
+    },
     /// Validate a config file; every error names its key path (exit 2 on errors).
     CheckConfig {
         /// The TOML config file.
         file: PathBuf,
+    },
+}
+
+#[derive(Subcommand)]
+enum EvalCommand {
+    /// Agreement of per-head traits with a reference: Pearson rho (p), MAE, MAPE per instance
+    /// and per row average, before and after the MCD failure-case filter.
+    Traits {
+        /// Estimated `heads.csv`.
+        #[arg(long = "pred")]
+        pred: PathBuf,
+        /// Reference `heads.csv` (e.g. the simulator's `gt/heads.csv`).
+        #[arg(long = "ref")]
+        reference: PathBuf,
+        /// Pair heads by `id` or by nearest `centre`.
+        #[arg(long = "match", default_value = "centre", value_parser = ["id", "centre"])]
+        match_by: String,
+        /// Largest centre distance of a match, cm (`--match centre`).
+        #[arg(long, default_value_t = 2.0)]
+        tolerance_cm: f64,
+        /// Print the report as JSON.
+        #[arg(long)]
+        json: bool,
     },
 }
 
@@ -73,6 +118,10 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::CheckConfig { file } => check_config(&file),
         Command::Simulate { preset, out, seed } => simulate(&preset, &out, seed),
+        Command::Traits { heads_dir, out, plot, rows, seed } => traits(&heads_dir, &out, plot, rows, seed),
+        Command::Eval { what: EvalCommand::Traits { pred, reference, match_by, tolerance_cm, json } } => {
+            eval_traits(&pred, &reference, &match_by, tolerance_cm, json)
+        }
     }
 }
 
@@ -102,6 +151,107 @@ fn simulate(preset: &str, out: &std::path::Path, seed: u64) -> anyhow::Result<Ex
         t.shadow_map_s,
         t.mean_render_s()
     );
+    Ok(ExitCode::SUCCESS)
+}
+
+fn traits(
+    heads_dir: &Path,
+    out: &Path,
+    plot: Option<PathBuf>,
+    rows: Option<PathBuf>,
+    seed: u64,
+) -> anyhow::Result<ExitCode> {
+    use wheat3dgs::phenotype::{batch, rows as prow, TraitParams};
+    if rows.is_some() && plot.is_none() {
+        return Err(usage("--rows needs --plot (rows come from plot.json)"));
+    }
+    let plot = plot.map(|p| wheat3dgs::store::plot::PlotInfo::read(&p)).transpose()?;
+    let t = std::time::Instant::now();
+    let measured = batch::measure_folder(heads_dir, &TraitParams::default(), plot.as_ref(), seed)?;
+    let records: Vec<_> = measured.iter().map(|m| m.record.clone()).collect();
+    wheat3dgs::store::heads::write_heads_csv(out, &records)?;
+    let ok = measured.iter().filter(|m| m.reason().is_none()).count();
+    println!(
+        "{}: {} heads, {} measured, in {:.2} s",
+        out.display(),
+        measured.len(),
+        ok,
+        t.elapsed().as_secs_f64()
+    );
+    for m in measured.iter().filter(|m| m.reason().is_some()) {
+        println!("  head {}: no traits: {}", m.record.id, m.reason().unwrap_or_default());
+    }
+    if let Some(plot) = &plot {
+        let rows_path = rows.unwrap_or_else(|| out.with_file_name("rows.csv"));
+        let summaries = prow::row_summaries(&records, Some(plot));
+        prow::write_rows_csv(&rows_path, &summaries)?;
+        let anova = prow::anova_by_trait(&records);
+        println!("{}: {} rows", rows_path.display(), summaries.len());
+        for tr in [prow::Trait::Length, prow::Trait::Width, prow::Trait::Volume] {
+            match anova.get(tr) {
+                Some(a) => println!("  ANOVA {}: F = {:.2}, p = {:.3e}", tr.column(), a.f, a.p),
+                None => println!("  ANOVA {}: not computable", tr.column()),
+            }
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn eval_traits(
+    pred: &Path,
+    reference: &Path,
+    match_by: &str,
+    tolerance_cm: f64,
+    json: bool,
+) -> anyhow::Result<ExitCode> {
+    use wheat3dgs::phenotype::agreement::{agreement, AgreementParams, MatchBy, Metrics};
+    if !(tolerance_cm > 0.0 && tolerance_cm.is_finite()) {
+        return Err(usage(format!("--tolerance-cm must be > 0, found {tolerance_cm}")));
+    }
+    let est = wheat3dgs::store::heads::read_heads_csv(pred)?;
+    let refs = wheat3dgs::store::heads::read_heads_csv(reference)?;
+    let params = AgreementParams {
+        match_by: if match_by == "id" { MatchBy::Id } else { MatchBy::Centre },
+        tolerance_m: tolerance_cm / 100.0,
+        ..Default::default()
+    };
+    let report = agreement(&refs, &est, &params)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+        return Ok(ExitCode::SUCCESS);
+    }
+    println!(
+        "matched {} of {} reference and {} estimated heads ({} unmatched reference, {} unmatched estimated)",
+        report.pairs.len(),
+        report.n_reference,
+        report.n_estimate,
+        report.unmatched_reference_ids.len(),
+        report.unmatched_estimate_ids.len()
+    );
+    let f = |x: Option<f64>, prec: usize| x.map_or("-".to_string(), |v| format!("{v:.prec$}"));
+    let line = |name: &str, m: &Metrics| {
+        println!(
+            "  {name:<22} n={:<4} rho={:<7} p={:<9} MAE={:<8} MAPE={}%",
+            m.n,
+            f(m.rho, 3),
+            m.p.map_or("-".into(), |p| format!("{p:.2e}")),
+            f(m.mae, 3),
+            f(m.mape, 1)
+        )
+    };
+    for t in &report.traits {
+        println!("{}:", t.trait_.column());
+        line("per instance", &t.all.per_instance);
+        line("per row", &t.all.per_row);
+        match &t.filtered {
+            Some(fm) => {
+                line("per instance, MCD", &fm.per_instance);
+                line("per row, MCD", &fm.per_row);
+                println!("  MCD filter dropped {} pairs", t.dropped_reference_ids.len());
+            }
+            None => println!("  MCD filter not applied: {}", t.filter_error.as_deref().unwrap_or("unknown")),
+        }
+    }
     Ok(ExitCode::SUCCESS)
 }
 

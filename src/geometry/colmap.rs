@@ -483,7 +483,7 @@ fn read_images_text(path: &Path) -> Result<Vec<ImageRecord>> {
         // The next physical line holds the 2D points (possibly empty), as COLMAP reads it.
         if let Some((ln2, pts)) = lines.next() {
             let toks: Vec<&str> = pts.split_whitespace().collect();
-            if toks.len() % 3 != 0 {
+            if !toks.len().is_multiple_of(3) {
                 return Err(StoreError::line(
                     path,
                     ln2,
@@ -519,7 +519,7 @@ fn read_points_text(path: &Path) -> Result<Vec<Point3D>> {
     for (ln, line) in data_lines(&text) {
         let err = |msg: String| StoreError::line(path, ln, msg);
         let f: Vec<&str> = line.split_whitespace().collect();
-        if f.len() < 8 || (f.len() - 8) % 2 != 0 {
+        if f.len() < 8 || !(f.len() - 8).is_multiple_of(2) {
             return Err(err(format!(
                 "expected POINT3D_ID X Y Z R G B ERROR followed by (IMAGE_ID, POINT2D_IDX) pairs, found {} fields",
                 f.len()
@@ -619,7 +619,7 @@ impl<'a> Cursor<'a> {
         let at = self.pos;
         let n = self.u64(what)?;
         let left = (self.data.len() - self.pos) as u64;
-        if n.checked_mul(min_size as u64).map_or(true, |b| b > left) {
+        if n.checked_mul(min_size as u64).is_none_or(|b| b > left) {
             return Err(StoreError::invalid(
                 self.path,
                 format!("{what} at offset {at} is {n}, more than the {left} bytes left can hold"),

@@ -318,7 +318,8 @@ mod tests {
             head(1, 1, [0.0, 0.0, 0.0], None, None, None),
             head(2, 1, [0.1, 0.0, 0.0], None, None, None),
         ];
-        // Estimate 10 is close to both 1 (5 mm) and 2 (... no, 9.5 cm); 11 is 8 mm from ref 1.
+        // Estimates 10 (5 mm) and 11 (8 mm) both fall within 2 cm of reference 1: the closer one
+        // wins and 11 stays unmatched; reference 2 and estimate 12 have no partner in range.
         let e = vec![
             head(10, 0, [0.005, 0.0, 0.0], None, None, None),
             head(11, 0, [0.0, 0.008, 0.0], None, None, None),

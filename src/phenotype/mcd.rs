@@ -217,7 +217,7 @@ pub fn min_cov_det(points: &[[f64; 2]], params: &McdParams) -> Result<Mcd> {
     for (_, g) in starts {
         let (g, idx) = c_steps(points, &g, h, 100);
         let det = g.det();
-        if best.as_ref().map_or(true, |b| det < b.0) {
+        if best.as_ref().is_none_or(|b| det < b.0) {
             best = Some((det, g, idx));
         }
     }

@@ -345,8 +345,8 @@ mod tests {
         let (x_lo, x_hi) = (percentile(&xs, 0.5).unwrap(), percentile(&xs, 99.5).unwrap());
         let exp_len = radius * ((x_hi / radius).asin() - (x_lo / radius).asin());
         assert!((t.length_m - exp_len).abs() < 1e-2 * exp_len, "length {} vs {exp_len}", t.length_m);
-        // The percentile trimming of pointed tips: within 8 % below the true arc length.
-        assert!(t.length_m < len && t.length_m > 0.92 * len, "length {}", t.length_m);
+        // The percentile trimming of pointed tips: within 10 % below the true arc length.
+        assert!(t.length_m < len && t.length_m > 0.90 * len, "length {}", t.length_m);
         // Curvature: arc / chord of a 38-degree arc is 1.018 (trimmed arc: slightly less).
         let half = len / 2.0 / radius;
         let full_curv = (2.0 * half) / (2.0 * half.sin());

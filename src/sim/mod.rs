@@ -29,6 +29,7 @@
 //! rendering is parallel per band of tile rows, and no pixel value depends on scheduling.
 
 mod dataset;
+pub mod frames;
 pub mod mesh;
 pub mod plant;
 mod raster;
@@ -40,6 +41,7 @@ mod shade;
 use std::fmt;
 use std::str::FromStr;
 
+pub use frames::SimFrameSource;
 pub use dataset::{write_dataset, GenotypeInfo, SimInfo, SimSummary, SimTimings, ViewInfo};
 pub use render::{render, render_masks, HeadVisibility, Render, RenderOptions, Renderer};
 pub use scene::{HeadTruth, Scene};

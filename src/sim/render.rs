@@ -106,8 +106,19 @@ impl Default for RenderOptions {
 pub struct Renderer<'a> {
     scene: &'a Scene,
     meshes: Vec<&'a SceneMesh>,
-    shadow: ShadowMap,
+    shadow: SharedShadow,
     sensor: Sensor,
+}
+
+/// The sun's shadow map of one scene, shareable between renderers of that scene (building it
+/// is the expensive part of [`Renderer::new`]).
+#[derive(Clone)]
+pub struct SharedShadow(std::sync::Arc<ShadowMap>);
+
+impl std::fmt::Debug for SharedShadow {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("SharedShadow")
+    }
 }
 
 impl std::fmt::Debug for Renderer<'_> {
@@ -129,7 +140,18 @@ impl<'a> Renderer<'a> {
         let lo = Vector3::new(b.min[0] - margin, b.min[1] - margin, b.min[2] - 0.02);
         let hi = Vector3::new(b.max[0] + margin, b.max[1] + margin, b.max[2] + 0.05);
         let shadow = ShadowMap::build(&meshes, &scene.lighting, lo, hi, scene.params.shadow_map_size);
-        Self { scene, meshes, shadow, sensor: Sensor::default() }
+        Self { scene, meshes, shadow: SharedShadow(std::sync::Arc::new(shadow)), sensor: Sensor::default() }
+    }
+
+    /// A renderer of `scene` reusing `shadow`, which must come from [`Renderer::shadow`] of a
+    /// renderer of the same scene.
+    pub fn with_shadow(scene: &'a Scene, shadow: SharedShadow) -> Self {
+        Self { scene, meshes: scene.meshes(), shadow, sensor: Sensor::default() }
+    }
+
+    /// The shadow map, to build further renderers of the same scene cheaply.
+    pub fn shadow(&self) -> SharedShadow {
+        self.shadow.clone()
     }
 
     /// Renders `view` with the full image model; `seed` drives the sensor noise.
@@ -157,7 +179,7 @@ impl<'a> Renderer<'a> {
         let bins = bin(&proj.tris, 0..proj.tris.len(), w, h);
         let eye = view.pose.centre();
         let light = &self.scene.lighting;
-        let shadow = opts.shadows.then_some(&self.shadow);
+        let shadow = opts.shadows.then_some(&*self.shadow.0);
         let noise_seed = stream(seed, name_hash(&view.name));
         let sensor = self.sensor;
         let mut rgb = vec![0u8; w * h * 3];

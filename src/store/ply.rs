@@ -280,7 +280,7 @@ fn parse_binary_body(
     for (ei, el) in elements.iter().enumerate().take(vi + 1) {
         // Fixed-size records need at least this many bytes; check before allocating.
         let min: usize = el.props.iter().map(|p| p.list.map_or(p.ty.size(), |c| c.size())).sum();
-        if el.count.checked_mul(min).map_or(true, |n| n > bytes.len() - pos) {
+        if el.count.checked_mul(min).is_none_or(|n| n > bytes.len() - pos) {
             return Err(truncated(pos, &format!("{} {} records", el.count, el.name)));
         }
         if ei == vi {
