@@ -58,6 +58,32 @@ enum Command {
         #[command(subcommand)]
         what: EvalCommand,
     },
+    /// Train 3D Gaussian Splatting on a dataset: writes gaussians.ply, metrics.json (held-out
+    /// PSNR/SSIM, time, memory) and renders/<view>.png of the held-out views (cameras 11, 12).
+    Train {
+        /// The dataset folder (images/, sparse/0, optional plot.json).
+        dataset: PathBuf,
+        /// Output folder (created; existing files are overwritten).
+        #[arg(long)]
+        out: PathBuf,
+        /// Training steps (the reference trains 15000). Shorter runs compress the densification,
+        /// opacity-reset, SH-degree and position learning-rate schedules by steps/15000.
+        #[arg(long, default_value_t = wheat3dgs::splat::train::REFERENCE_STEPS)]
+        steps: u64,
+        /// Compute backend; `cpu` (the reference implementation) is the only one today.
+        #[arg(long, default_value = "cpu")]
+        backend: String,
+        /// Hard cap on the number of Gaussians (edge memory budget); densification keeps the
+        /// highest-gradient candidates that fit. No cap by default.
+        #[arg(long)]
+        max_gaussians: Option<usize>,
+        /// Seed of the random initial points, the view order and the split samples.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// RAM budget for decoded training images, MiB (least recently used ones are dropped).
+        #[arg(long, default_value_t = 1024)]
+        image_cache_mb: u64,
+    },
     /// Validate a config file; every error names its key path (exit 2 on errors).
     CheckConfig {
         /// The TOML config file.
@@ -118,6 +144,9 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::CheckConfig { file } => check_config(&file),
         Command::Simulate { preset, out, seed } => simulate(&preset, &out, seed),
+        Command::Train { dataset, out, steps, backend, max_gaussians, seed, image_cache_mb } => {
+            train(&dataset, &out, steps, &backend, max_gaussians, seed, image_cache_mb)
+        }
         Command::Traits { heads_dir, out, plot, rows, seed } => traits(&heads_dir, &out, plot, rows, seed),
         Command::Eval { what: EvalCommand::Traits { pred, reference, match_by, tolerance_cm, json } } => {
             eval_traits(&pred, &reference, &match_by, tolerance_cm, json)
@@ -252,6 +281,47 @@ fn eval_traits(
             None => println!("  MCD filter not applied: {}", t.filter_error.as_deref().unwrap_or("unknown")),
         }
     }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn train(
+    dataset: &std::path::Path,
+    out: &std::path::Path,
+    steps: u64,
+    backend: &str,
+    max_gaussians: Option<usize>,
+    seed: u64,
+    image_cache_mb: u64,
+) -> anyhow::Result<ExitCode> {
+    use wheat3dgs::splat::train::{self, BackendKind, TrainConfig, TrainProgress};
+    let backend: BackendKind = backend.parse().map_err(|e: train::TrainError| usage(e.to_string()))?;
+    let config = TrainConfig {
+        seed,
+        max_gaussians,
+        image_cache_bytes: image_cache_mb.saturating_mul(1 << 20),
+        ..TrainConfig::for_steps(steps)
+    };
+    config.validate().map_err(|e| usage(e.to_string()))?;
+    let mut progress = TrainProgress::new(steps);
+    let result = train::train(dataset, out, &config, backend, |s| progress.update(s));
+    progress.finish();
+    let m = result.with_context(|| format!("training on {}", dataset.display()))?;
+    let fmt = |v: Option<f32>, d: usize| v.map_or_else(|| "n/a".to_string(), |x| format!("{x:.d$}"));
+    println!(
+        "{}: {} steps ({} backend, seed {}) in {:.1} s ({:.2} steps/s): {} Gaussians, final loss {:.4}, \
+         held-out PSNR {} dB SSIM {}, peak memory {}",
+        out.display(),
+        m.steps,
+        m.backend,
+        m.seed,
+        m.time_s.train_s,
+        m.steps_per_s,
+        m.gaussians,
+        m.final_loss,
+        fmt(m.psnr, 2),
+        fmt(m.ssim, 3),
+        m.peak_rss_bytes.map_or_else(|| "n/a".to_string(), train::memory::human_bytes)
+    );
     Ok(ExitCode::SUCCESS)
 }
 

@@ -29,6 +29,7 @@ pub mod raster;
 pub mod render;
 pub mod sh;
 pub mod tiles;
+pub mod train;
 pub mod vulkan;
 
 pub use camera::SplatCamera;

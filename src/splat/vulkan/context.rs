@@ -686,7 +686,7 @@ impl Kernel {
                 Err((_, e)) => {
                     d.destroy_pipeline_layout(layout, None);
                     d.destroy_descriptor_set_layout(set_layout, None);
-                    return Err(VulkanError::Vk { call: "vkCreateComputePipelines", result: e });
+                    return Err(VulkanError::Shader { name, msg: format!("vkCreateComputePipelines failed: {e}") });
                 }
             };
             Ok(Self { inner: inner.clone(), name, set_layout, layout, pipeline, bindings, push_bytes })

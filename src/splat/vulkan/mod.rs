@@ -14,6 +14,7 @@
 //! callers can fall back to the CPU reference.
 
 pub mod context;
+pub mod kernels;
 
 pub use context::{devices, select_device, DeviceInfo, DeviceKind, DeviceSelector, GpuBuffer, Kernel, Recorder, RunTimings, VulkanContext};
 

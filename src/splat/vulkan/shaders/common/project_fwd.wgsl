@@ -153,7 +153,7 @@ fn normalize_or_zero(v: vec3<f32>) -> vec4<f32> {
 // Unclamped SH sums + 0.5 per channel (sh::eval_color before the clamp).
 fn sh_raw_color(i: u32, degree: u32, view_dir: vec3<f32>) -> vec3<f32> {
     let d = normalize_or_zero(view_dir).xyz;
-    let b = sh_basis(degree, d);
+    var b = sh_basis(degree, d);
     let n = num_sh_coeffs(degree);
     let base = 48u * i;
     var s = vec3<f32>(0.0);
@@ -204,7 +204,7 @@ fn project_fwd(i: u32) -> Fwd {
     let qn = vec4<f32>(q.x / qnorm, q.y / qnorm, q.z / qnorm, q.w / qnorm);
     let r = quat_to_rotmat(qn);
     // Σ = M M^T, M = R diag(s).
-    let m = array<vec3<f32>, 3>(r[0] * s, r[1] * s, r[2] * s);
+    var m = array<vec3<f32>, 3>(r[0] * s, r[1] * s, r[2] * s);
     var sigma: array<vec3<f32>, 3>;
     for (var a = 0u; a < 3u; a++) {
         let ma = m[a];

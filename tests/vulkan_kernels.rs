@@ -1,0 +1,456 @@
+//! Every Vulkan kernel against its CPU reference function on random scenes with fixed seeds.
+//!
+//! Needs a Vulkan device: lavapipe (`mesa-vulkan-drivers`, which CI installs) is enough. Without
+//! one every test fails and says so, unless `WHEAT_SKIP_VULKAN=1`, which skips them with a
+//! printed note. Scenes are small (at most a few thousand Gaussians, images up to 96x80) because
+//! lavapipe shares the machine's two cores.
+//!
+//! Tolerances (each test states its own): projection 1e-4 relative + 1e-3 px (means, extents)
+//! or 1e-4 absolute (colours, opacities, conics relative); culling, tile counts, keys, the sort,
+//! tile ranges and `n_contrib` exact; rasterized image and final T 1e-4 absolute; gradients
+//! relative to the largest magnitude of each buffer (summation order differs on the GPU).
+
+use std::sync::OnceLock;
+
+use nalgebra::Vector3;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use wheat3dgs::geometry::{Intrinsics, Pose};
+use wheat3dgs::splat::camera::SplatCamera;
+use wheat3dgs::splat::model::{Gaussian, Gaussians, SH_STRIDE};
+use wheat3dgs::splat::project::project;
+use wheat3dgs::splat::render::RenderOptions;
+use wheat3dgs::splat::sh::rgb_to_sh_dc;
+use wheat3dgs::splat::tiles::{self, TileGrid};
+use wheat3dgs::splat::project::ProjectedGrads;
+use wheat3dgs::splat::raster;
+use wheat3dgs::splat::vulkan::kernels::{
+    DeviceGaussianGrads, DeviceGaussians, DeviceIntersections, DeviceProjected, DeviceProjectedGrads, DeviceRaster, Kernels,
+    ScanScratch, SORT_BLOCK,
+};
+use wheat3dgs::splat::vulkan::{devices, DeviceSelector, VulkanContext};
+
+struct Gpu {
+    ctx: VulkanContext,
+    k: Kernels,
+}
+
+static GPU: OnceLock<Result<Gpu, String>> = OnceLock::new();
+
+/// The shared device, or `None` (with a note) when `WHEAT_SKIP_VULKAN=1`. Panics with install
+/// advice when no device can be opened.
+fn gpu() -> Option<&'static Gpu> {
+    if std::env::var("WHEAT_SKIP_VULKAN").as_deref() == Ok("1") {
+        eprintln!("note: WHEAT_SKIP_VULKAN=1, skipping this Vulkan kernel test");
+        return None;
+    }
+    let g = GPU.get_or_init(|| {
+        let ctx = VulkanContext::new(&DeviceSelector::Auto).map_err(|e| e.to_string())?;
+        let k = Kernels::new(&ctx).map_err(|e| e.to_string())?;
+        Ok(Gpu { ctx, k })
+    });
+    match g {
+        Ok(g) => Some(g),
+        Err(e) => panic!(
+            "no usable Vulkan device: {e}. Install mesa-vulkan-drivers and libvulkan1 (lavapipe; CI \
+             installs them), or set WHEAT_SKIP_VULKAN=1 to skip the Vulkan tests"
+        ),
+    }
+}
+
+fn camera(w: u32, h: u32, f: f64, eye: [f64; 3]) -> SplatCamera {
+    let k = Intrinsics { width: w, height: h, fx: f, fy: f * 1.05, cx: w as f64 / 2.0 - 0.3, cy: h as f64 / 2.0 + 0.2, dist: [0.0; 5] };
+    let pose = Pose::look_at(Vector3::new(eye[0], eye[1], eye[2]), Vector3::new(0.0, 0.0, 0.1), Vector3::z());
+    SplatCamera::new(&k, &pose).expect("valid test camera")
+}
+
+/// Random Gaussians in a cube of half-side `half` around the origin, with a few degenerate ones
+/// (zero quaternion, NaN position, huge scale) that projection must cull.
+fn random_scene(seed: u64, n: usize, half: f32, log_scale: (f32, f32), sh_rest: f32) -> Gaussians {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut g = Gaussians::default();
+    for i in 0..n {
+        let mut one = Gaussian {
+            position: [rng.gen_range(-half..half), rng.gen_range(-half..half), rng.gen_range(-half..half)],
+            log_scale: [
+                rng.gen_range(log_scale.0..log_scale.1),
+                rng.gen_range(log_scale.0..log_scale.1),
+                rng.gen_range(log_scale.0..log_scale.1),
+            ],
+            rotation: [rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0)],
+            opacity_logit: rng.gen_range(-4.0..4.0),
+            sh: [0.0; SH_STRIDE],
+        };
+        for c in 0..3 {
+            one.sh[c] = rgb_to_sh_dc(rng.gen_range(0.1..0.9));
+        }
+        for k in 3..SH_STRIDE {
+            one.sh[k] = rng.gen_range(-sh_rest..sh_rest);
+        }
+        match i % 97 {
+            13 => one.rotation = [0.0; 4],
+            29 => one.position[1] = f32::NAN,
+            41 => one.log_scale[2] = 200.0,
+            _ => {}
+        }
+        g.push(&one);
+    }
+    g
+}
+
+/// `|a - b| <= abs + rel * |b|` for every element, with a message naming the worst element.
+fn assert_close(what: &str, got: &[f32], want: &[f32], rel: f32, abs: f32) {
+    assert_eq!(got.len(), want.len(), "{what}: length");
+    let mut worst = (0usize, 0.0f32);
+    for (i, (&a, &b)) in got.iter().zip(want).enumerate() {
+        let excess = (a - b).abs() - (abs + rel * b.abs());
+        if !(excess <= worst.1) && !(a == b) {
+            worst = (i, excess);
+        }
+    }
+    let i = worst.0;
+    assert!(worst.1 <= 0.0, "{what}[{i}]: GPU {} vs CPU {} (tolerance {rel} rel + {abs} abs)", got[i], want[i]);
+}
+
+#[test]
+fn devices_are_listed_and_auto_selection_opens_one() {
+    let Some(g) = gpu() else { return };
+    let list = devices().expect("device list");
+    assert!(!list.is_empty());
+    let opened = g.ctx.info();
+    assert!(list.iter().any(|d| d.name == opened.name && d.unsuitable.is_none()), "{opened} not in {list:?}");
+    // Selecting by index and by a name substring opens the same device.
+    let by_index = VulkanContext::new(&DeviceSelector::Index(opened.index)).expect("open by index");
+    assert_eq!(by_index.info().name, opened.name);
+    let needle = opened.name.split_whitespace().next().unwrap_or("").to_uppercase();
+    let by_name = VulkanContext::new(&needle.parse().unwrap()).expect("open by name");
+    assert_eq!(by_name.info().name, opened.name);
+    let e = VulkanContext::new(&DeviceSelector::Name("no such device xyz".into())).unwrap_err().to_string();
+    assert!(e.contains("no Vulkan device matches") && e.contains(&opened.name), "{e}");
+}
+
+#[test]
+fn buffers_round_trip_and_fill_with_timing_marks() {
+    let Some(g) = gpu() else { return };
+    let data: Vec<f32> = (0..1000).map(|i| i as f32 * 0.5 - 3.0).collect();
+    let a = g.ctx.buffer_from("a", &data).unwrap();
+    assert_eq!(g.ctx.download::<f32>(&a, 1000).unwrap(), data);
+    let b = g.ctx.buffer("b", 4000).unwrap();
+    let t = g
+        .ctx
+        .run(|r| {
+            r.mark("start");
+            r.copy(&a, &b, 4000);
+            r.mark("copy");
+            r.fill(&a, 7);
+            r.mark("fill");
+        })
+        .unwrap();
+    assert_eq!(g.ctx.download::<f32>(&b, 1000).unwrap(), data);
+    assert!(g.ctx.download::<u32>(&a, 1000).unwrap().iter().all(|&v| v == 7));
+    if g.ctx.has_timestamps() {
+        let labels: Vec<&str> = t.marks.iter().map(|m| m.0).collect();
+        assert_eq!(labels, ["copy", "fill"]);
+        assert!(t.marks.iter().all(|m| m.1 >= 0.0));
+    }
+    // Too-small buffers are an error, not a panic.
+    assert!(g.ctx.upload(&b, &vec![0u32; 2000]).is_err());
+}
+
+/// Projection + SH on the GPU vs `project::project`.
+fn check_projection(seed: u64, n: usize, opts: &RenderOptions) {
+    let Some(g) = gpu() else { return };
+    let cam = camera(96, 80, 70.0, [0.6, -2.4, 1.2]);
+    let scene = random_scene(seed, n, 0.8, (-4.5, -2.0), 0.3);
+    let want = project(&scene, &cam, opts);
+    let dg = DeviceGaussians::upload(&g.ctx, &scene).unwrap();
+    let dp = DeviceProjected::new(&g.ctx, n).unwrap();
+    g.ctx.run(|r| g.k.project(r, &dg, &cam, opts, &dp)).unwrap();
+    let got = dp.download(&g.ctx).unwrap();
+    // Culling identical.
+    let vis_cpu: Vec<bool> = want.radii.iter().map(|&r| r > 0).collect();
+    let vis_gpu: Vec<bool> = got.radii.iter().map(|&r| r > 0).collect();
+    assert_eq!(vis_gpu, vis_cpu, "culled set differs");
+    assert!(want.num_visible() > n / 4, "scene too sparse: {} visible", want.num_visible());
+    // Radii: ceil() of a value that differs in the last bits may step by one pixel.
+    for (i, (&a, &b)) in got.radii.iter().zip(&want.radii).enumerate() {
+        assert!(a.abs_diff(b) <= 1, "radius {i}: {a} vs {b}");
+    }
+    assert_close("means2d", &got.means2d, &want.means2d, 1e-4, 1e-3);
+    assert_close("depths", &got.depths, &want.depths, 1e-5, 1e-6);
+    assert_close("conics", &got.conics, &want.conics, 1e-3, 1e-6);
+    assert_close("extents", &got.extents, &want.extents, 1e-4, 1e-3);
+    assert_close("colors", &got.colors, &want.colors, 1e-4, 1e-4);
+    assert_close("opacities", &got.opacities, &want.opacities, 1e-5, 1e-6);
+}
+
+#[test]
+fn projection_matches_cpu_at_every_sh_degree() {
+    for degree in 0..=3 {
+        check_projection(100 + degree as u64, 1500, &RenderOptions { sh_degree: degree, ..Default::default() });
+    }
+}
+
+#[test]
+fn projection_matches_cpu_without_alpha_cutoff() {
+    // alpha_min = 0: infinite extents, nothing culled by opacity.
+    check_projection(7, 800, &RenderOptions { alpha_min: 0.0, background: [0.2, 0.3, 0.4], ..Default::default() });
+}
+
+#[test]
+fn scan_matches_cpu_exclusive_scan_over_three_levels() {
+    let Some(g) = gpu() else { return };
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    for n in [1usize, 1000, 1023, 1024, 5000, 1_100_000] {
+        let counts: Vec<u32> = (0..n).map(|_| rng.gen_range(0..40)).collect();
+        let (want, total) = tiles::exclusive_scan(&counts);
+        let input = g.ctx.buffer_from("counts", &counts).unwrap();
+        let output = g.ctx.buffer("offsets", 4 * (n as u64 + 1)).unwrap();
+        let scratch = ScanScratch::new(&g.ctx, n + 1).unwrap();
+        g.ctx.run(|r| g.k.scan(r, &input, &output, n, &scratch)).unwrap();
+        let got: Vec<u32> = g.ctx.download(&output, n + 1).unwrap();
+        assert_eq!(&got[..n], &want[..], "n = {n}");
+        assert_eq!(got[n] as usize, total, "n = {n}: total");
+    }
+}
+
+/// Random `(key, value)` pairs with the CPU key layout: `(tile << 32) | depth bits`.
+fn random_pairs(rng: &mut ChaCha8Rng, m: usize, tiles: u64, distinct: u32) -> (Vec<u64>, Vec<u32>) {
+    let keys = (0..m)
+        .map(|_| {
+            let t = rng.gen_range(0..tiles);
+            let d = (rng.gen_range(0..distinct) as f32 * 0.013 + 0.05).to_bits() as u64;
+            (t << 32) | d
+        })
+        .collect();
+    let vals = (0..m).map(|_| rng.gen()).collect();
+    (keys, vals)
+}
+
+#[test]
+fn radix_sort_matches_cpu_sort_exactly() {
+    let Some(g) = gpu() else { return };
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    // Sizes around the 2048-key block, one with a two-level histogram scan (> 64 blocks);
+    // few distinct depths make many equal keys (stability).
+    for (m, tiles, distinct) in [(2usize, 1u64, 4u32), (2047, 7, 50), (2049, 300, 100_000), (40_000, 300, 30), (150_001, 4800, 1_000_000)] {
+        let (keys, vals) = random_pairs(&mut rng, m, tiles, distinct);
+        let key_bits = 32 + (64 - (tiles - 1).leading_zeros());
+        let (mut want_k, mut want_v) = (keys.clone(), vals.clone());
+        tiles::radix_sort_pairs(&mut want_k, &mut want_v, key_bits);
+        let isect = DeviceIntersections::new(&g.ctx, 1, m, 1).unwrap();
+        g.ctx.upload(&isect.keys_a, &keys).unwrap();
+        g.ctx.upload(&isect.vals_a, &vals).unwrap();
+        let mut in_b = false;
+        g.ctx.run(|r| in_b = g.k.sort(r, &isect.sort_buffers(), m, key_bits)).unwrap();
+        let (kb, vb) = if in_b { (&isect.keys_b, &isect.vals_b) } else { (&isect.keys_a, &isect.vals_a) };
+        let got_k: Vec<u64> = g.ctx.download(kb, m).unwrap();
+        let got_v: Vec<u32> = g.ctx.download(vb, m).unwrap();
+        assert!(got_k == want_k, "m = {m}: keys differ");
+        assert!(got_v == want_v, "m = {m}: values differ (stability)");
+    }
+}
+
+/// GPU stages 2–4 on the CPU's stage-1 output vs `tiles::intersect` (exact).
+fn check_intersections(seed: u64, n: usize, w: u32, h: u32, opts: &RenderOptions) {
+    let Some(g) = gpu() else { return };
+    let cam = camera(w, h, 0.9 * w as f64, [0.6, -2.4, 1.2]);
+    let scene = random_scene(seed, n, 0.8, (-4.0, -2.0), 0.2);
+    let grid = TileGrid::new(w, h);
+    let p = project(&scene, &cam, opts);
+    let want = tiles::intersect(&p, &grid, opts.alpha_min);
+    let dp = DeviceProjected::upload(&g.ctx, &p).unwrap();
+    let mut isect = DeviceIntersections::new(&g.ctx, n, 1, grid.num_tiles()).unwrap();
+    g.ctx
+        .run(|r| {
+            g.k.count_tiles(r, &dp, &grid, opts.alpha_min, &isect.counts);
+            g.k.scan(r, &isect.counts, &isect.offsets, n, &isect.scan);
+        })
+        .unwrap();
+    let counts: Vec<u32> = g.ctx.download(&isect.counts, n).unwrap();
+    assert_eq!(counts, want.tiles_touched, "tile counts");
+    let offsets: Vec<u32> = g.ctx.download(&isect.offsets, n + 1).unwrap();
+    let (want_off, m) = tiles::exclusive_scan(&want.tiles_touched);
+    assert_eq!(&offsets[..n], &want_off[..]);
+    assert_eq!(offsets[n] as usize, m);
+    assert!(m > 2 * SORT_BLOCK, "scene too small: {m} intersections");
+    // Re-plan for the real count (as the renderer does), keeping counts and offsets.
+    let fresh = DeviceIntersections::new(&g.ctx, n, m, grid.num_tiles()).unwrap();
+    g.ctx.upload(&fresh.offsets, &offsets).unwrap();
+    isect = fresh;
+    g.ctx.run(|r| g.k.emit(r, &dp, &grid, opts.alpha_min, &isect)).unwrap();
+    let (want_keys, want_ids) =
+        tiles::emit_intersections(&p, &grid, opts.alpha_min, &want.tiles_touched, &want_off, m);
+    assert_eq!(g.ctx.download::<u64>(&isect.keys_a, m).unwrap(), want_keys, "emitted keys");
+    assert_eq!(g.ctx.download::<u32>(&isect.gids_unsorted, m).unwrap(), want_ids, "emitted ids");
+    assert_eq!(g.ctx.download::<u32>(&isect.vals_a, m).unwrap(), (0..m as u32).collect::<Vec<_>>(), "slots");
+    let mut in_b = false;
+    g.ctx
+        .run(|r| {
+            in_b = g.k.sort(r, &isect.sort_buffers(), m, grid.key_bits());
+            let (k, v) = if in_b { (&isect.keys_b, &isect.vals_b) } else { (&isect.keys_a, &isect.vals_a) };
+            g.k.tile_ranges(r, k, v, &isect.gids_unsorted, &isect.tile_ranges, &isect.gids_sorted, m);
+        })
+        .unwrap();
+    let kb = if in_b { &isect.keys_b } else { &isect.keys_a };
+    assert_eq!(g.ctx.download::<u64>(kb, m).unwrap(), want.keys, "sorted keys");
+    assert_eq!(g.ctx.download::<u32>(&isect.gids_sorted, m).unwrap(), want.gaussian_ids, "sorted ids");
+    assert_eq!(g.ctx.download::<u32>(&isect.tile_ranges, 2 * grid.num_tiles()).unwrap(), want.tile_ranges, "ranges");
+}
+
+#[test]
+fn intersection_sort_and_ranges_match_cpu_exactly() {
+    check_intersections(31, 2000, 96, 80, &RenderOptions::default());
+    // Partial edge tiles (100x70 is not a multiple of 16).
+    check_intersections(32, 1500, 100, 70, &RenderOptions::default());
+}
+
+#[test]
+fn intersections_without_alpha_cutoff_cover_every_tile() {
+    check_intersections(33, 500, 64, 48, &RenderOptions { alpha_min: 0.0, ..Default::default() });
+}
+
+/// Stages 2–4 on the GPU for the projected Gaussians `dp`: count, scan, read the 4-byte total,
+/// allocate, emit, sort, ranges. Returns the buffers, the intersection count and where the sort
+/// left its result.
+fn gpu_intersect(g: &Gpu, dp: &DeviceProjected, grid: &TileGrid, alpha_min: f32) -> (DeviceIntersections, usize, bool) {
+    let n = dp.n;
+    let probe = DeviceIntersections::new(&g.ctx, n, 1, grid.num_tiles()).unwrap();
+    g.ctx
+        .run(|r| {
+            g.k.count_tiles(r, dp, grid, alpha_min, &probe.counts);
+            g.k.scan(r, &probe.counts, &probe.offsets, n, &probe.scan);
+        })
+        .unwrap();
+    let offsets: Vec<u32> = g.ctx.download(&probe.offsets, n + 1).unwrap();
+    let m = offsets[n] as usize;
+    let isect = DeviceIntersections::new(&g.ctx, n, m, grid.num_tiles()).unwrap();
+    g.ctx.upload(&isect.offsets, &offsets).unwrap();
+    let mut in_b = false;
+    g.ctx
+        .run(|r| {
+            g.k.emit(r, dp, grid, alpha_min, &isect);
+            in_b = g.k.sort(r, &isect.sort_buffers(), m, grid.key_bits());
+            let (k, v) = (isect.sorted_keys(in_b), isect.sorted(in_b).slots);
+            g.k.tile_ranges(r, k, v, &isect.gids_unsorted, &isect.tile_ranges, &isect.gids_sorted, m);
+        })
+        .unwrap();
+    (isect, m, in_b)
+}
+
+/// Largest |x| of a buffer (the scale of gradient tolerances).
+fn max_abs(v: &[f32]) -> f32 {
+    v.iter().fold(0.0f32, |m, x| m.max(x.abs()))
+}
+
+struct RasterCase {
+    seed: u64,
+    n: usize,
+    w: u32,
+    h: u32,
+    opts: RenderOptions,
+}
+
+const RASTER_CASES: [RasterCase; 3] = [
+    RasterCase { seed: 41, n: 2500, w: 96, h: 80, opts: RenderOptions { sh_degree: 3, background: [0.0; 3], near: 0.01, dilation: 0.3, alpha_min: 1.0 / 255.0, alpha_max: 0.99, t_min: 1e-4 } },
+    // Partial edge tiles, coloured background, dense enough for early stops.
+    RasterCase { seed: 42, n: 3000, w: 100, h: 70, opts: RenderOptions { sh_degree: 1, background: [0.3, 0.6, 0.9], near: 0.01, dilation: 0.3, alpha_min: 1.0 / 255.0, alpha_max: 0.99, t_min: 1e-2 } },
+    // No cut-off: every Gaussian reaches every pixel of the image.
+    RasterCase { seed: 43, n: 200, w: 48, h: 40, opts: RenderOptions { sh_degree: 2, background: [0.1, 0.2, 0.3], near: 0.01, dilation: 0.3, alpha_min: 0.0, alpha_max: 0.99, t_min: 1e-4 } },
+];
+
+#[test]
+fn rasterize_matches_cpu() {
+    let Some(g) = gpu() else { return };
+    for c in &RASTER_CASES {
+        let cam = camera(c.w, c.h, 0.9 * c.w as f64, [0.6, -2.4, 1.2]);
+        let scene = random_scene(c.seed, c.n, 0.8, (-4.0, -2.3), 0.2);
+        let grid = TileGrid::new(c.w, c.h);
+        let p = project(&scene, &cam, &c.opts);
+        let isect = tiles::intersect(&p, &grid, c.opts.alpha_min);
+        let want = raster::rasterize(&p, &isect, &grid, &c.opts);
+        let dp = DeviceProjected::upload(&g.ctx, &p).unwrap();
+        let (di, _m, in_b) = gpu_intersect(g, &dp, &grid, c.opts.alpha_min);
+        let out = DeviceRaster::new(&g.ctx, &grid).unwrap();
+        g.ctx.run(|r| g.k.rasterize(r, &dp, &di.sorted(in_b), &grid, &c.opts, &out)).unwrap();
+        let got = out.download(&g.ctx).unwrap();
+        // Tolerance: 1e-4 absolute on colour and transmittance; n_contrib exact.
+        assert_close("image", &got.image, &want.image, 0.0, 1e-4);
+        assert_close("final_t", &got.final_t, &want.final_t, 0.0, 1e-4);
+        assert_eq!(got.n_contrib, want.n_contrib, "seed {}: n_contrib", c.seed);
+        let saturated = want.final_t.iter().filter(|&&t| t < 0.05).count();
+        assert!(saturated > 0 && saturated < want.final_t.len(), "seed {}: {saturated} saturated pixels", c.seed);
+    }
+}
+
+/// `|a - b| <= rel * |b| + frac * max|want|` elementwise.
+fn assert_grad_close(what: &str, got: &[f32], want: &[f32], rel: f32, frac: f32) {
+    let scale = max_abs(want);
+    assert!(scale > 0.0, "{what}: all-zero reference gradient");
+    assert_close(what, got, want, rel, frac * scale);
+}
+
+#[test]
+fn rasterize_backward_matches_cpu() {
+    let Some(g) = gpu() else { return };
+    for c in &RASTER_CASES {
+        let cam = camera(c.w, c.h, 0.9 * c.w as f64, [0.6, -2.4, 1.2]);
+        let scene = random_scene(c.seed, c.n, 0.8, (-4.0, -2.3), 0.2);
+        let grid = TileGrid::new(c.w, c.h);
+        let p = project(&scene, &cam, &c.opts);
+        let isect = tiles::intersect(&p, &grid, c.opts.alpha_min);
+        let fwd = raster::rasterize(&p, &isect, &grid, &c.opts);
+        let mut rng = ChaCha8Rng::seed_from_u64(c.seed + 1000);
+        let v_image: Vec<f32> = (0..fwd.image.len()).map(|_| rng.gen_range(-1.0..1.0)).collect();
+        let want = raster::rasterize_backward(&p, &isect, &grid, &c.opts, &fwd, &v_image);
+        let dp = DeviceProjected::upload(&g.ctx, &p).unwrap();
+        let (di, m, in_b) = gpu_intersect(g, &dp, &grid, c.opts.alpha_min);
+        let out = DeviceRaster::new(&g.ctx, &grid).unwrap();
+        let dv = g.ctx.buffer_from("v_image", &v_image).unwrap();
+        let ig = g.ctx.buffer("isect grads", 4 * 9 * m as u64).unwrap();
+        let pg = DeviceProjectedGrads::new(&g.ctx, c.n).unwrap();
+        g.ctx
+            .run(|r| {
+                g.k.rasterize(r, &dp, &di.sorted(in_b), &grid, &c.opts, &out);
+                g.k.rasterize_backward(r, &dp, &di.sorted(in_b), &di.offsets, &grid, &c.opts, &out, &dv, &ig, &pg);
+            })
+            .unwrap();
+        let got = pg.download(&g.ctx).unwrap();
+        // Per-pixel terms are summed in another order on the GPU (subgroup tree): 1e-3 relative
+        // plus 1e-4 of the buffer's largest magnitude.
+        assert_grad_close("v_means2d", &got.means2d, &want.means2d, 1e-3, 1e-4);
+        assert_grad_close("v_conics", &got.conics, &want.conics, 1e-3, 1e-4);
+        assert_grad_close("v_colors", &got.colors, &want.colors, 1e-3, 1e-4);
+        assert_grad_close("v_opacities", &got.opacities, &want.opacities, 1e-3, 1e-4);
+    }
+}
+
+#[test]
+fn project_backward_matches_cpu() {
+    let Some(g) = gpu() else { return };
+    for (seed, degree) in [(51u64, 3u32), (52, 0), (53, 2)] {
+        let opts = RenderOptions { sh_degree: degree, ..Default::default() };
+        let n = 1200;
+        let cam = camera(96, 80, 70.0, [0.6, -2.4, 1.2]);
+        let scene = random_scene(seed, n, 0.8, (-4.0, -2.0), 0.3);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut pg = ProjectedGrads::zeros(n);
+        for v in pg.means2d.iter_mut().chain(&mut pg.conics).chain(&mut pg.colors).chain(&mut pg.opacities) {
+            *v = rng.gen_range(-1.0..1.0);
+        }
+        let want = wheat3dgs::splat::project::project_backward(&scene, &cam, &opts, &pg);
+        let dg = DeviceGaussians::upload(&g.ctx, &scene).unwrap();
+        let dpg = DeviceProjectedGrads::upload(&g.ctx, &pg).unwrap();
+        let out = DeviceGaussianGrads::new(&g.ctx, n).unwrap();
+        g.ctx.run(|r| g.k.project_backward(r, &dg, &cam, &opts, &dpg, &out)).unwrap();
+        let got = out.download(&g.ctx).unwrap();
+        // Same formulas, f32 rounding differs (fma, exp/sqrt ulps): 1e-3 relative plus 1e-5 of
+        // the buffer's largest magnitude.
+        assert_grad_close("positions", &got.positions, &want.positions, 1e-3, 1e-5);
+        assert_grad_close("log_scales", &got.log_scales, &want.log_scales, 1e-3, 1e-5);
+        assert_grad_close("rotations", &got.rotations, &want.rotations, 1e-3, 1e-5);
+        assert_grad_close("opacity_logits", &got.opacity_logits, &want.opacity_logits, 1e-4, 1e-6);
+        assert_grad_close("sh", &got.sh, &want.sh, 1e-4, 1e-6);
+        assert_eq!(got.means2d, want.means2d, "means2d pass through");
+    }
+}
