@@ -6,6 +6,7 @@
 pub mod config;
 pub mod geometry;
 pub mod phenotype;
+pub mod segment3d;
 pub mod sim;
 pub mod splat;
 pub mod store;

@@ -66,8 +66,9 @@ enum Command {
         /// Output folder (created; existing files are overwritten).
         #[arg(long)]
         out: PathBuf,
-        /// Training steps (the reference trains 15000). Shorter runs compress the densification,
-        /// opacity-reset, SH-degree and position learning-rate schedules by steps/15000.
+        /// Training steps (the reference trains 15000). Shorter runs compress the schedules'
+        /// phases by steps/15000 (densification window, opacity-reset and SH-degree intervals,
+        /// position learning-rate decay); densification stays every 100 steps.
         #[arg(long, default_value_t = wheat3dgs::splat::train::REFERENCE_STEPS)]
         steps: u64,
         /// Compute backend; `cpu` (the reference implementation) is the only one today.

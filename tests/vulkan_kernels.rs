@@ -19,16 +19,18 @@ use wheat3dgs::geometry::{Intrinsics, Pose};
 use wheat3dgs::splat::camera::SplatCamera;
 use wheat3dgs::splat::model::{Gaussian, Gaussians, SH_STRIDE};
 use wheat3dgs::splat::project::project;
-use wheat3dgs::splat::render::RenderOptions;
+use wheat3dgs::splat::render::{self, RenderOptions};
 use wheat3dgs::splat::sh::rgb_to_sh_dc;
 use wheat3dgs::splat::tiles::{self, TileGrid};
 use wheat3dgs::splat::project::ProjectedGrads;
+use wheat3dgs::splat::adam::{AdamConfig, AdamState, LearningRates, ParamGroup};
+use wheat3dgs::splat::loss::{self, LAMBDA_DSSIM};
 use wheat3dgs::splat::raster;
 use wheat3dgs::splat::vulkan::kernels::{
     DeviceGaussianGrads, DeviceGaussians, DeviceIntersections, DeviceProjected, DeviceProjectedGrads, DeviceRaster, Kernels,
-    ScanScratch, SORT_BLOCK,
+    LossScratch, ScanScratch, SORT_BLOCK,
 };
-use wheat3dgs::splat::vulkan::{devices, DeviceSelector, VulkanContext};
+use wheat3dgs::splat::vulkan::{devices, DeviceSelector, VulkanContext, VulkanError, VulkanRenderer};
 
 struct Gpu {
     ctx: VulkanContext,
@@ -453,4 +455,171 @@ fn project_backward_matches_cpu() {
         assert_grad_close("sh", &got.sh, &want.sh, 1e-4, 1e-6);
         assert_eq!(got.means2d, want.means2d, "means2d pass through");
     }
+}
+
+#[test]
+fn fused_l1_dssim_loss_and_gradient_match_cpu() {
+    let Some(g) = gpu() else { return };
+    let mut rng = ChaCha8Rng::seed_from_u64(61);
+    for (w, h, lambda) in [(70u32, 50u32, LAMBDA_DSSIM), (32, 16, 0.5), (5, 3, 0.2)] {
+        let target: Vec<f32> = (0..3 * w * h).map(|_| rng.gen_range(0.0..1.0)).collect();
+        // A rendered image near the target (the usual regime) with some exact ties (sign 0).
+        let img: Vec<f32> = target
+            .iter()
+            .enumerate()
+            .map(|(i, &t)| if i % 17 == 0 { t } else { (t + rng.gen_range(-0.2..0.2f32)).clamp(0.0, 1.0) })
+            .collect();
+        let want = loss::loss_and_grad(&img, &target, w, h, lambda).unwrap();
+        let grid = TileGrid::new(w, h);
+        let di = g.ctx.buffer_from("img", &img).unwrap();
+        let dt = g.ctx.buffer_from("target", &target).unwrap();
+        let dg = g.ctx.buffer("grad", 4 * img.len() as u64).unwrap();
+        let scratch = LossScratch::new(&g.ctx, &grid).unwrap();
+        g.ctx.run(|r| g.k.loss(r, &di, &dt, &grid, lambda, &scratch, &dg)).unwrap();
+        let res: Vec<f32> = g.ctx.download(&scratch.result, 3).unwrap();
+        // Scalars: 1e-5 absolute (f32 per-tile sums vs the CPU's f64 sums).
+        for (name, got, want) in [("loss", res[0], want.loss), ("l1", res[1], want.l1), ("ssim", res[2], want.ssim)] {
+            assert!((got - want).abs() < 1e-5, "{w}x{h} {name}: GPU {got} vs CPU {want}");
+        }
+        let grad: Vec<f32> = g.ctx.download(&dg, img.len()).unwrap();
+        // Gradient: same arithmetic order; 1e-3 relative plus 1e-4 of the largest magnitude.
+        assert_grad_close("loss gradient", &grad, &want.grad, 1e-3, 1e-4);
+    }
+}
+
+#[test]
+fn adam_matches_cpu_with_split_sh_learning_rates() {
+    let Some(g) = gpu() else { return };
+    let mut rng = ChaCha8Rng::seed_from_u64(71);
+    let cfg = AdamConfig::default();
+    for (n, sh) in [(1000usize, false), (48 * 300, true)] {
+        let mut params: Vec<f32> = (0..n).map(|_| rng.gen_range(-2.0..2.0)).collect();
+        let dp = g.ctx.buffer_from("params", &params).unwrap();
+        let dgr = g.ctx.buffer("grads", 4 * n as u64).unwrap();
+        let dm = g.ctx.buffer_from("m", &vec![0.0f32; n]).unwrap();
+        let dv = g.ctx.buffer_from("v", &vec![0.0f32; n]).unwrap();
+        let mut st = AdamState::new(n);
+        for step in 1..=3u64 {
+            let grads: Vec<f32> = (0..n).map(|_| rng.gen_range(-1.0..1.0) * 10f32.powi(rng.gen_range(-6..2))).collect();
+            g.ctx.upload(&dgr, &grads).unwrap();
+            let lrs = sh.then_some((2.5e-3, 1.25e-4));
+            st.update(&mut params, &grads, &cfg, |i| match lrs {
+                Some((dc, rest)) => {
+                    if i % SH_STRIDE < 3 {
+                        dc
+                    } else {
+                        rest
+                    }
+                }
+                None => 0.05,
+            });
+            g.ctx.run(|r| g.k.adam(r, [&dp, &dgr, &dm, &dv], n, &cfg, step, 0.05, lrs)).unwrap();
+        }
+        // Same update rule; sqrt/division may differ by an ulp: 1e-5 relative + 1e-7.
+        assert_close("params", &g.ctx.download::<f32>(&dp, n).unwrap(), &params, 1e-5, 1e-7);
+        assert_close("m", &g.ctx.download::<f32>(&dm, n).unwrap(), &st.m, 1e-5, 1e-12);
+        assert_close("v", &g.ctx.download::<f32>(&dv, n).unwrap(), &st.v, 1e-5, 1e-15);
+    }
+}
+
+/// Fraction of elements outside `|a - b| <= abs`, and the largest error.
+fn error_stats(got: &[f32], want: &[f32], abs: f32) -> (f64, f32) {
+    let mut bad = 0usize;
+    let mut worst = 0.0f32;
+    for (&a, &b) in got.iter().zip(want) {
+        let e = (a - b).abs();
+        if !(e <= abs) && a != b {
+            bad += 1;
+        }
+        if e > worst {
+            worst = e;
+        }
+    }
+    (bad as f64 / want.len().max(1) as f64, worst)
+}
+
+#[test]
+fn renderer_forward_and_backward_match_the_cpu_renderer() {
+    let Some(g) = gpu() else { return };
+    let (w, h) = (100u32, 70u32);
+    let cam = camera(w, h, 90.0, [0.6, -2.4, 1.2]);
+    let opts = RenderOptions { background: [0.2, 0.1, 0.4], ..Default::default() };
+    let scene = random_scene(81, 2500, 0.8, (-4.0, -2.3), 0.2);
+    let want = render::render(&scene, &cam, &opts).unwrap();
+    let mut rr = VulkanRenderer::new(&g.ctx, &scene).unwrap();
+    assert!(matches!(rr.backward(&[]), Err(VulkanError::NoForwardPass)));
+    let m = rr.render(&cam, &opts).unwrap();
+    let got = rr.download_render().unwrap();
+    // The GPU projects too, so tile tests near their cut-off may go either way: the
+    // intersection count agrees to 0.1 % and the image to 1e-4 on all but 0.1 % of the values
+    // (a contribution right at alpha_min may flip), never by more than 2e-2.
+    let m_cpu = want.intersections.len();
+    assert!((m as f64 - m_cpu as f64).abs() <= 1e-3 * m_cpu as f64, "{m} vs {m_cpu} intersections");
+    let (frac, worst) = error_stats(&got.raster.image, &want.raster.image, 1e-4);
+    assert!(frac <= 1e-3 && worst <= 2e-2, "image: {frac} off, worst {worst}");
+    assert_eq!(rr.image().unwrap(), got.raster.image);
+    // Backward of a random image gradient.
+    let mut rng = ChaCha8Rng::seed_from_u64(82);
+    let v_image: Vec<f32> = (0..3 * w * h).map(|_| rng.gen_range(-1.0..1.0)).collect();
+    assert!(rr.backward(&v_image[1..]).is_err());
+    let gw = render::backward(&scene, &cam, &opts, &want, &v_image).unwrap();
+    rr.backward(&v_image).unwrap();
+    let gg = rr.grads().unwrap();
+    // Gradients: 1e-3 relative plus 1e-3 of each buffer's largest magnitude, on all but 0.5 %
+    // of the values (Gaussians touching a flipped contribution).
+    for (name, a, b) in [
+        ("positions", &gg.positions, &gw.positions),
+        ("log_scales", &gg.log_scales, &gw.log_scales),
+        ("rotations", &gg.rotations, &gw.rotations),
+        ("opacity_logits", &gg.opacity_logits, &gw.opacity_logits),
+        ("sh", &gg.sh, &gw.sh),
+        ("means2d", &gg.means2d, &gw.means2d),
+    ] {
+        let scale = max_abs(b);
+        let bad = a.iter().zip(b.iter()).filter(|(x, y)| (*x - *y).abs() > 1e-3 * y.abs() + 1e-3 * scale).count();
+        assert!(bad as f64 <= 5e-3 * b.len() as f64, "{name}: {bad} of {} outside tolerance", b.len());
+    }
+}
+
+#[test]
+fn train_step_equals_its_parts_and_reduces_the_loss() {
+    let Some(g) = gpu() else { return };
+    let (w, h) = (64u32, 48u32);
+    let cam = camera(w, h, 60.0, [0.6, -2.4, 1.2]);
+    let opts = RenderOptions::default();
+    let truth = random_scene(91, 600, 0.6, (-3.5, -2.5), 0.1);
+    let target = render::render(&truth, &cam, &opts).unwrap().raster.image;
+    // Start from a perturbed copy.
+    let mut start = truth.clone();
+    let mut rng = ChaCha8Rng::seed_from_u64(92);
+    for v in start.positions.iter_mut() {
+        *v += rng.gen_range(-0.03..0.03);
+    }
+    for v in start.sh.iter_mut().step_by(3) {
+        *v += rng.gen_range(-0.5..0.5);
+    }
+    let cfg = AdamConfig::default();
+    let lr = LearningRates { position: 1e-3, ..Default::default() };
+    // Parts: render, loss, backward, adam.
+    let mut a = VulkanRenderer::new(&g.ctx, &start).unwrap();
+    a.render(&cam, &opts).unwrap();
+    let parts_loss = a.loss(&target, LAMBDA_DSSIM).unwrap();
+    a.backward_loss().unwrap();
+    a.adam_step(&cfg, &lr).unwrap();
+    // Fused step.
+    let mut b = VulkanRenderer::new(&g.ctx, &start).unwrap();
+    let s = b.train_step(&cam, &opts, &target, LAMBDA_DSSIM, &cfg, &lr).unwrap();
+    assert_eq!([s.loss, s.l1, s.ssim], parts_loss);
+    assert_eq!(a.model().unwrap(), b.model().unwrap(), "fused step differs from its parts");
+    assert_eq!(a.adam_state(ParamGroup::Sh).unwrap(), b.adam_state(ParamGroup::Sh).unwrap());
+    // The loss matches the CPU loss of the same image.
+    let cpu = loss::loss_and_grad(&render::render(&start, &cam, &opts).unwrap().raster.image, &target, w, h, LAMBDA_DSSIM).unwrap();
+    assert!((s.loss - cpu.loss).abs() < 1e-3 * cpu.loss, "{} vs {}", s.loss, cpu.loss);
+    // Thirty more steps reduce the loss by a third.
+    let mut last = s.loss;
+    for _ in 0..30 {
+        last = b.train_step(&cam, &opts, &target, LAMBDA_DSSIM, &cfg, &lr).unwrap().loss;
+    }
+    assert!(last < 0.67 * s.loss, "loss {} -> {last}", s.loss);
+    assert!(b.backward(&vec![0.0; target.len()]).is_err(), "no backward after an update without a forward pass");
 }

@@ -1,19 +1,23 @@
-//! Convex hull volume with Qhull (the `qhull` crate, which builds Qhull from source).
+//! Convex hull volume with the pure-Rust `quickhull` crate (robust predicates; no C toolchain
+//! or libclang needed, unlike the `qhull` bindings, so `cargo run` works on a bare machine).
 //!
-//! The hull is triangulated (`Qt`), so every facet is a triangle; the volume is the sum of the
-//! tetrahedra spanned by each facet and the centroid of the hull vertices (inside a convex
-//! hull, so every tetrahedron counts positively whatever the facet orientation).
+//! The points are centred on their mean before the hull is built (the crate works in `f32`,
+//! and centring keeps plot-frame offsets of hundreds of metres from eating the precision); the
+//! volume is the sum of the signed tetrahedra spanned by each triangle and the centroid,
+//! accumulated in `f64`. Relative error from the `f32` vertices is below 1e-5, far under the
+//! measurement noise of a head.
 
-use qhull::Qh;
+use glam::Vec3A;
+use quickhull::ConvexTriangleMesh;
 
 /// Why the hull volume could not be computed.
 #[derive(Clone, Debug, PartialEq, thiserror::Error)]
 pub enum HullError {
     #[error("convex hull needs at least 4 points, found {0}")]
     TooFewPoints(usize),
-    /// Qhull refused the input, typically because it is flat (coplanar or collinear).
-    #[error("Qhull failed: {0}")]
-    Qhull(String),
+    /// The points span no volume (coplanar, collinear or coincident), or the hull failed.
+    #[error("convex hull failed: {0}")]
+    Flat(String),
 }
 
 /// Volume of the convex hull of `points` (same unit as the points, cubed).
@@ -21,7 +25,6 @@ pub fn convex_hull_volume(points: &[[f64; 3]]) -> Result<f64, HullError> {
     if points.len() < 4 {
         return Err(HullError::TooFewPoints(points.len()));
     }
-    // Centre the points: Qhull's roundoff estimates scale with the coordinates' magnitude.
     let n = points.len() as f64;
     let mut c = [0.0; 3];
     for p in points {
@@ -29,57 +32,30 @@ pub fn convex_hull_volume(points: &[[f64; 3]]) -> Result<f64, HullError> {
             c[k] += p[k] / n;
         }
     }
-    let centred: Vec<[f64; 3]> = points.iter().map(|p| [p[0] - c[0], p[1] - c[1], p[2] - c[2]]).collect();
-    let qh = Qh::builder()
-        .compute(true)
-        .triangulate(true)
-        .build_from_iter(centred.iter().map(|p| p.iter().copied()))
-        .map_err(|e| HullError::Qhull(one_line(&e.to_string())))?;
-
-    let mut tris: Vec<[[f64; 3]; 3]> = Vec::new();
-    for facet in qh.facets() {
-        let Some(vs) = facet.vertices() else { continue };
-        let pts: Vec<[f64; 3]> = vs.iter().filter_map(|v| v.point().map(|p| [p[0], p[1], p[2]])).collect();
-        if pts.len() == 3 {
-            tris.push([pts[0], pts[1], pts[2]]);
-        } else {
-            return Err(HullError::Qhull(format!("facet with {} vertices after triangulation", pts.len())));
-        }
+    if points.iter().flatten().any(|v| !v.is_finite()) {
+        return Err(HullError::Flat("non-finite coordinate".into()));
     }
-    if tris.is_empty() {
-        return Err(HullError::Qhull("no facets".into()));
+    let centred: Vec<Vec3A> =
+        points.iter().map(|p| Vec3A::new((p[0] - c[0]) as f32, (p[1] - c[1]) as f32, (p[2] - c[2]) as f32)).collect();
+    let mesh = ConvexTriangleMesh::try_from_points(&centred, None).map_err(|e| HullError::Flat(e.to_string()))?;
+    let (vs, tris) = (mesh.vertices(), mesh.indices());
+    if tris.len() < 4 {
+        return Err(HullError::Flat(format!("the points span no volume ({} hull triangles)", tris.len())));
     }
-    // Interior reference point: centroid of the distinct hull vertices.
-    let mut inner = [0.0; 3];
-    let mut count = 0.0;
-    for v in qh.vertices() {
-        if let Some(p) = v.point() {
-            for k in 0..3 {
-                inner[k] += p[k];
-            }
-            count += 1.0;
-        }
-    }
-    if count == 0.0 {
-        return Err(HullError::Qhull("no vertices".into()));
-    }
-    let o = [inner[0] / count, inner[1] / count, inner[2] / count];
+    let extent = centred.iter().fold(0.0f64, |m, p| m.max(p.abs().max_element() as f64));
     let vol: f64 = tris
         .iter()
-        .map(|[a, b, d]| {
-            let u = [a[0] - o[0], a[1] - o[1], a[2] - o[2]];
-            let v = [b[0] - o[0], b[1] - o[1], b[2] - o[2]];
-            let w = [d[0] - o[0], d[1] - o[1], d[2] - o[2]];
-            let det = u[0] * (v[1] * w[2] - v[2] * w[1]) - u[1] * (v[0] * w[2] - v[2] * w[0])
-                + u[2] * (v[0] * w[1] - v[1] * w[0]);
-            det.abs() / 6.0
+        .map(|t| {
+            let [a, b, d] = t.map(|i| vs[i as usize].as_dvec3());
+            a.dot(b.cross(d)) / 6.0
         })
-        .sum();
+        .sum::<f64>()
+        .abs();
+    // A flat cloud yields a sliver hull whose volume is pure roundoff.
+    if vol <= 1e-9 * (2.0 * extent).powi(3) {
+        return Err(HullError::Flat(format!("the points span no volume (hull volume {vol:e})")));
+    }
     Ok(vol)
-}
-
-fn one_line(s: &str) -> String {
-    s.split_whitespace().collect::<Vec<_>>().join(" ")
 }
 
 #[cfg(test)]
@@ -97,7 +73,7 @@ mod tests {
         pts.push([0.2, 0.7, 0.1]);
         pts.push([0.5, 0.5, 0.0]);
         let v = convex_hull_volume(&pts).unwrap();
-        assert!((v - 1.0).abs() < 1e-12, "{v}");
+        assert!((v - 1.0).abs() < 1e-6, "{v}");
     }
 
     #[test]
@@ -107,16 +83,16 @@ mod tests {
         let pts = [o, [o[0] + 0.02, o[1], o[2]], [o[0], o[1] + 0.03, o[2]], [o[0], o[1], o[2] + 0.04]];
         let v = convex_hull_volume(&pts).unwrap();
         let exact = 0.02 * 0.03 * 0.04 / 6.0;
-        assert!((v - exact).abs() < 1e-9 * exact.max(1e-12) + 1e-15, "{v} vs {exact}");
+        assert!((v - exact).abs() < 1e-5 * exact, "{v} vs {exact}");
     }
 
     #[test]
     fn flat_inputs_are_errors_not_panics() {
         assert_eq!(convex_hull_volume(&[[0.0; 3]; 3]), Err(HullError::TooFewPoints(3)));
         let planar: Vec<[f64; 3]> = (0..50).map(|i| [(i % 7) as f64, (i / 7) as f64, 0.0]).collect();
-        assert!(matches!(convex_hull_volume(&planar), Err(HullError::Qhull(_))));
+        assert!(matches!(convex_hull_volume(&planar), Err(HullError::Flat(_))));
         let line: Vec<[f64; 3]> = (0..20).map(|i| [i as f64, 2.0 * i as f64, 0.0]).collect();
-        assert!(matches!(convex_hull_volume(&line), Err(HullError::Qhull(_))));
-        assert!(matches!(convex_hull_volume(&[[1.0, 2.0, 3.0]; 10]), Err(HullError::Qhull(_))));
+        assert!(matches!(convex_hull_volume(&line), Err(HullError::Flat(_))));
+        assert!(matches!(convex_hull_volume(&[[1.0, 2.0, 3.0]; 10]), Err(HullError::Flat(_))));
     }
 }

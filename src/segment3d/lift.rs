@@ -114,7 +114,7 @@ impl ViewContribs {
 /// dropped (the seed-view height filter; its background weight stays). Views are counted once
 /// however many of the set's masks they hold.
 pub fn lift_mask_set(
-    views: &[ViewContribs],
+    views: &[&ViewContribs],
     set: &[(usize, usize)],
     seed_filter: Option<&[bool]>,
     bias: f32,
@@ -246,7 +246,7 @@ mod tests {
             total: Sparse { ids: vec![0, 1, 2], values: vec![1.0; 3] },
             masks: vec![Sparse { ids: vec![1, 2], values: vec![0.9, 0.6] }],
         };
-        let views = [v0, v1];
+        let views = [&v0, &v1];
         assert_eq!(lift_mask_set(&views, &[(0, 0)], None, 0.0), vec![0, 2]);
         // G0: 0.8 vs 1.2 (two views' totals), G1: 1.3 vs 0.7, G2: 1.35 vs 0.65.
         assert_eq!(lift_mask_set(&views, &[(0, 0), (1, 0)], None, 0.0), vec![1, 2]);

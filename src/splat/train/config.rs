@@ -6,13 +6,21 @@
 //!
 //! The reference's schedules are tied to its 15 000 steps (densify from 500 to 11 000 every 100,
 //! opacity reset every 3 000, one SH degree more every 1 000, position learning rate decaying
-//! over 30 000). [`TrainConfig::for_steps`] keeps all of them for `steps >= 15 000` and, for a
-//! shorter run, multiplies each of these six step counts by `steps / 15 000` (rounded, at least 1),
-//! so a run of any length goes through the same phases in the same proportions: `--steps 2000`
-//! densifies from step 67 to 1 467 every 13 steps, resets opacity every 400 steps, reaches SH
-//! degree 3 at step 400 and decays the position learning rate over 4 000 steps (ending, like
-//! the reference, at a tenth of its initial value). The screen-size prune threshold, learning
-//! rates, gradient threshold and every other value are not step counts and stay as they are.
+//! over 30 000). [`TrainConfig::for_steps`] keeps all of them for `steps >= 15 000`; for a
+//! shorter run it multiplies five of these step counts by `steps / 15 000` (rounded, at least
+//! 1): densification start and end, opacity reset interval, SH degree interval and the position
+//! learning-rate decay, so the run goes through the same phases in the same proportions.
+//! `--steps 2000` densifies from step 67 to 1 467, resets opacity every 400 steps, reaches SH
+//! degree 3 at step 400 and decays the position learning rate over 4 000 steps (ending, like the
+//! reference, at a tenth of its initial value).
+//!
+//! The densification **interval stays at 100 steps**: it is the number of views whose
+//! gradients each densification decision averages (about 3 epochs of 30 views), not a phase of
+//! the run. Compressing it too was tried: at 300 steps it densified every 2 steps, on gradients
+//! of an unconverged model averaged over 2 views, and grew the tiny preset's 5 400 initial
+//! Gaussians to 139 000 (on 160x121 images). A short run therefore densifies fewer times
+//! (`--steps 2000`: 14 rounds instead of 105) and ends with fewer Gaussians.
+//! Learning rates, thresholds and every other value are not step counts and stay as they are.
 
 use crate::splat::adam::{AdamConfig, LearningRates};
 use crate::splat::render::RenderOptions;
@@ -154,15 +162,14 @@ impl TrainConfig {
         c
     }
 
-    /// Multiplies every step-count parameter of the schedules by `factor` (rounded, at least
-    /// 1): densification start, end and interval, opacity reset interval, SH degree interval
-    /// and the position learning-rate decay.
+    /// Multiplies the phase lengths of the schedules by `factor` (rounded, at least 1):
+    /// densification start and end, opacity reset interval, SH degree interval and the
+    /// position learning-rate decay; not the densification interval (module docs).
     pub fn scale_schedule(&mut self, factor: f64) {
         let s = |v: u64| ((v as f64 * factor).round() as u64).max(1);
         let d = &mut self.densify;
         d.from_step = s(d.from_step);
         d.until_step = s(d.until_step);
-        d.interval = s(d.interval);
         d.opacity_reset_interval = s(d.opacity_reset_interval);
         self.sh_degree_interval = s(self.sh_degree_interval);
         self.position_lr_steps = s(self.position_lr_steps);
@@ -281,14 +288,14 @@ mod tests {
     fn short_runs_compress_every_schedule_proportionally() {
         let c = TrainConfig::for_steps(2_000);
         let d = c.densify;
-        assert_eq!((d.from_step, d.until_step, d.interval, d.opacity_reset_interval), (67, 1_467, 13, 400));
+        assert_eq!((d.from_step, d.until_step, d.interval, d.opacity_reset_interval), (67, 1_467, 100, 400));
         assert_eq!((c.sh_degree_interval, c.position_lr_steps), (133, 4_000));
         // Not step counts: unchanged.
         assert_eq!(d.grad_threshold, 2e-4);
         assert_eq!(d.max_screen_size, Some(20.0));
-        // Very short runs never get a zero interval.
+        // Very short runs never get a zero step count.
         let c = TrainConfig::for_steps(3);
-        assert_eq!(c.densify.interval, 1);
+        assert_eq!((c.densify.from_step, c.densify.opacity_reset_interval, c.sh_degree_interval), (1, 1, 1));
         assert!(c.validate().is_ok());
     }
 

@@ -447,17 +447,24 @@ impl VulkanContext {
 
     /// Reads the first `len` elements of `buf`.
     pub fn download<T: bytemuck::Pod>(&self, buf: &GpuBuffer, len: usize) -> Result<Vec<T>, VulkanError> {
+        self.download_at(buf, 0, len)
+    }
+
+    /// Reads `len` elements of `buf` starting at element `first`.
+    pub fn download_at<T: bytemuck::Pod>(&self, buf: &GpuBuffer, first: usize, len: usize) -> Result<Vec<T>, VulkanError> {
         let mut out = vec![T::zeroed(); len];
         let bytes: &mut [u8] = bytemuck::cast_slice_mut(&mut out);
-        if bytes.len() as u64 > buf.size {
-            return Err(VulkanError::BufferTooSmall { name: buf.name.clone(), size: buf.size, needed: bytes.len() as u64 });
+        let offset = (first * std::mem::size_of::<T>()) as u64;
+        let needed = offset + bytes.len() as u64;
+        if needed > buf.size {
+            return Err(VulkanError::BufferTooSmall { name: buf.name.clone(), size: buf.size, needed });
         }
-        if bytes.is_empty() || buf.read_mapped(bytes) {
+        if bytes.is_empty() || buf.read_mapped(offset, bytes) {
             return Ok(out);
         }
         let staging = GpuBuffer::new(self, "staging download", bytes.len() as u64, MemoryLocation::GpuToCpu)?;
-        self.run(|r| r.copy(buf, &staging, bytes.len() as u64))?;
-        if !staging.read_mapped(bytes) {
+        self.run(|r| r.copy_region(buf, offset, &staging, 0, bytes.len() as u64))?;
+        if !staging.read_mapped(0, bytes) {
             return Err(VulkanError::Memory("staging buffer is not host-visible".into()));
         }
         Ok(out)
@@ -592,22 +599,30 @@ impl GpuBuffer {
         &self.name
     }
 
+    /// The host mapping, when the memory is host-visible and coherent (no flush needed).
+    fn coherent_ptr(&self) -> Option<std::ptr::NonNull<std::ffi::c_void>> {
+        let a = self.allocation.as_ref()?;
+        a.memory_properties().contains(vk::MemoryPropertyFlags::HOST_COHERENT).then_some(a.mapped_ptr()).flatten()
+    }
+
     /// Writes `bytes` at the start through the host mapping; `false` when not host-visible.
     fn write_mapped(&self, bytes: &[u8]) -> bool {
-        let Some(ptr) = self.allocation.as_ref().and_then(|a| a.mapped_ptr()) else { return false };
+        let Some(ptr) = self.coherent_ptr() else { return false };
         // SAFETY: the mapping covers `size >= bytes.len()` bytes (checked by callers); runs are
-        // synchronous, so the device is not accessing the buffer now; memory from gpu-allocator's
-        // host-visible types is coherent or flushed by it for CpuToGpu/GpuOnly-mapped use on
-        // coherent heaps (lavapipe's only type is HOST_COHERENT).
+        // synchronous, so the device is not accessing the buffer now; the memory is coherent.
         unsafe { std::ptr::copy_nonoverlapping(bytes.as_ptr(), ptr.as_ptr().cast::<u8>(), bytes.len()) };
         true
     }
 
-    /// Reads the first `out.len()` bytes through the host mapping; `false` when not host-visible.
-    fn read_mapped(&self, out: &mut [u8]) -> bool {
-        let Some(ptr) = self.allocation.as_ref().and_then(|a| a.mapped_ptr()) else { return false };
-        // SAFETY: as in `write_mapped`; the device finished writing (fence waited).
-        unsafe { std::ptr::copy_nonoverlapping(ptr.as_ptr().cast::<u8>(), out.as_mut_ptr(), out.len()) };
+    /// Reads `out.len()` bytes from byte `offset` through the host mapping; `false` when not
+    /// host-visible.
+    fn read_mapped(&self, offset: u64, out: &mut [u8]) -> bool {
+        let Some(ptr) = self.coherent_ptr() else { return false };
+        // SAFETY: as in `write_mapped` (callers check `offset + out.len() <= size`); the device
+        // finished writing (fence waited).
+        unsafe {
+            std::ptr::copy_nonoverlapping(ptr.as_ptr().cast::<u8>().add(offset as usize), out.as_mut_ptr(), out.len())
+        };
         true
     }
 }
@@ -797,11 +812,18 @@ impl Recorder<'_> {
 
     /// Copies the first `bytes` bytes of `src` to `dst`.
     pub fn copy(&mut self, src: &GpuBuffer, dst: &GpuBuffer, bytes: u64) {
+        self.copy_region(src, 0, dst, 0, bytes);
+    }
+
+    /// Copies `bytes` bytes from byte `src_offset` of `src` to byte `dst_offset` of `dst`
+    /// (clipped to both buffers).
+    pub fn copy_region(&mut self, src: &GpuBuffer, src_offset: u64, dst: &GpuBuffer, dst_offset: u64, bytes: u64) {
+        let bytes = bytes.min(src.size.saturating_sub(src_offset)).min(dst.size.saturating_sub(dst_offset));
         if bytes == 0 {
             return;
         }
         let inner = &*self.ctx.inner;
-        let region = [vk::BufferCopy::default().size(bytes.min(src.size).min(dst.size))];
+        let region = [vk::BufferCopy::default().src_offset(src_offset).dst_offset(dst_offset).size(bytes)];
         // SAFETY: recording state; both buffers alive for the run, TRANSFER usages set, and
         // the region lies inside both.
         unsafe { inner.device.cmd_copy_buffer(inner.cmd, src.buffer, dst.buffer, &region) };

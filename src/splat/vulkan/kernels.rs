@@ -150,6 +150,10 @@ pub struct Kernels {
     rasterize_backward: Kernel,
     isect_reduce: Kernel,
     project_backward: Kernel,
+    ssim_forward: Kernel,
+    ssim_backward: Kernel,
+    loss_finalize: Kernel,
+    adam: Kernel,
 }
 
 impl Kernels {
@@ -170,6 +174,10 @@ impl Kernels {
             rasterize_backward: ctx.kernel("rasterize_backward", shaders::RASTERIZE_BACKWARD, 11, 48)?,
             isect_reduce: ctx.kernel("isect_reduce", shaders::ISECT_REDUCE, 6, 16)?,
             project_backward: ctx.kernel("project_backward", shaders::PROJECT_BACKWARD, 15, 96)?,
+            ssim_forward: ctx.kernel("ssim_forward", shaders::SSIM_FORWARD, 6, 80)?,
+            ssim_backward: ctx.kernel("ssim_backward", shaders::SSIM_BACKWARD, 6, 80)?,
+            loss_finalize: ctx.kernel("loss_finalize", shaders::LOSS_FINALIZE, 2, 80)?,
+            adam: ctx.kernel("adam", shaders::ADAM, 4, 48)?,
         })
     }
 
@@ -376,6 +384,104 @@ impl Kernels {
             &out.means2d,
         ];
         r.dispatch(&self.project_backward, &b, &cam_push(cam, opts, g.n), groups(g.n, 64));
+    }
+}
+
+impl Kernels {
+    /// Fused L1 + D-SSIM ([`crate::splat::loss::loss_and_grad`]) of `img` against `target`
+    /// (`3 W H` floats each, in `grid`'s size): writes dLoss/d(image) into `grad` and
+    /// `[loss, l1, ssim]` into `scratch.result`.
+    pub fn loss(
+        &self,
+        r: &mut Recorder<'_>,
+        img: &GpuBuffer,
+        target: &GpuBuffer,
+        grid: &TileGrid,
+        lambda_dssim: f32,
+        scratch: &LossScratch,
+        grad: &GpuBuffer,
+    ) {
+        let total = 3 * grid.width as usize * grid.height as usize;
+        let w = crate::splat::loss::gaussian_window();
+        let mut push = Push::default()
+            .u(grid.width)
+            .u(grid.height)
+            .u(grid.tiles_x)
+            .u(grid.num_tiles() as u32)
+            .f((1.0 - lambda_dssim) / total as f32)
+            .f(-lambda_dssim / total as f32)
+            .f(lambda_dssim)
+            .f(0.0);
+        for v in w {
+            push = push.f(v);
+        }
+        let push = push.done();
+        let tiles = grid_1d(grid.num_tiles() as u32);
+        let g3 = [tiles[0], tiles[1], 3];
+        let b = [img, target, &scratch.g_m, &scratch.g_xx, &scratch.g_xy, &scratch.partials];
+        r.dispatch(&self.ssim_forward, &b, &push, g3);
+        let b = [img, target, &scratch.g_m, &scratch.g_xx, &scratch.g_xy, grad];
+        r.dispatch(&self.ssim_backward, &b, &push, g3);
+        r.dispatch(&self.loss_finalize, &[&scratch.partials, &scratch.result], &push, [1, 1, 1]);
+    }
+
+    /// One Adam update ([`crate::splat::adam::AdamState::update`]) of the first `n` elements of
+    /// `params` with `grads` and moments `m`, `v`; `step` is the step count after this update
+    /// (>= 1). With `sh_lrs = Some((dc, rest))` the SH buffer's two learning rates apply.
+    pub fn adam(
+        &self,
+        r: &mut Recorder<'_>,
+        bufs: [&GpuBuffer; 4],
+        n: usize,
+        cfg: &crate::splat::adam::AdamConfig,
+        step: u64,
+        lr: f32,
+        sh_lrs: Option<(f32, f32)>,
+    ) {
+        let t = step.min(i32::MAX as u64) as i32;
+        let bc1 = 1.0 - cfg.beta1.powi(t);
+        let bc2_sqrt = (1.0 - cfg.beta2.powi(t)).sqrt();
+        let (split, a, b) = match sh_lrs {
+            Some((dc, rest)) => (1, dc, rest),
+            None => (0, lr, lr),
+        };
+        let push = Push::default()
+            .u(n as u32)
+            .u(split)
+            .f(a)
+            .f(b)
+            .f(cfg.beta1)
+            .f(cfg.beta2)
+            .f(cfg.eps)
+            .f(bc1)
+            .f(bc2_sqrt)
+            .done();
+        r.dispatch(&self.adam, &bufs, &push, groups(n, 256));
+    }
+}
+
+/// Intermediate buffers of [`Kernels::loss`] for one image size.
+#[derive(Debug)]
+pub struct LossScratch {
+    pub g_m: GpuBuffer,
+    pub g_xx: GpuBuffer,
+    pub g_xy: GpuBuffer,
+    /// `[c * tiles + t]`: per-tile (SSIM sum, |x - y| sum).
+    pub partials: GpuBuffer,
+    /// `[loss, l1, ssim]`.
+    pub result: GpuBuffer,
+}
+
+impl LossScratch {
+    pub fn new(ctx: &VulkanContext, grid: &TileGrid) -> Result<Self, VulkanError> {
+        let px = 3 * grid.width as usize * grid.height as usize;
+        Ok(Self {
+            g_m: ctx.buffer("ssim dS/dmu", bytes_f32(px))?,
+            g_xx: ctx.buffer("ssim dS/dxx", bytes_f32(px))?,
+            g_xy: ctx.buffer("ssim dS/dxy", bytes_f32(px))?,
+            partials: ctx.buffer("loss partials", bytes_f32(2 * 3 * grid.num_tiles()))?,
+            result: ctx.buffer("loss result", 16)?,
+        })
     }
 }
 
