@@ -8,6 +8,8 @@
 //! zero-initialisation** (naga's polyfill made a kernel 3.7x slower on lavapipe; every kernel
 //! writes its shared memory before reading it), buffer accesses unchecked (the host sizes every
 //! buffer and dispatch), indices into private and workgroup arrays restricted (a cheap clamp).
+//! naga's control-flow uniformity check is off: the kernels' early-stop loops leave on values
+//! every invocation reads after the same barrier, which naga cannot prove uniform.
 
 use std::fmt::Write as _;
 use std::fs;

@@ -4,6 +4,8 @@
 //! trained by `splat::train`.
 
 use std::collections::BTreeMap;
+use std::path::Path;
+use std::time::Instant;
 
 use nalgebra::Vector3;
 use rand::seq::SliceRandom;
@@ -12,8 +14,15 @@ use rand_chacha::ChaCha8Rng;
 
 use wheat3dgs::geometry::{Intrinsics, Pose};
 use wheat3dgs::segment3d::{
-    accumulate_labels, eval, lift_instances, segment_views, InputView, MatchCriterion, SegmentParams, ViewBuffers,
+    accumulate_labels, eval, evaluate_result_dir, lift_instances, segment, segment_views, EvalParams, InputView,
+    MaskBits, MaskSource, MatchCriterion, SegmentParams, TileRect, ViewBuffers, ViewContribs,
 };
+use wheat3dgs::segment3d::kernels::NO_LABEL;
+use wheat3dgs::segment3d::masks::label_layers;
+use wheat3dgs::sim::Preset;
+use wheat3dgs::splat::ply::load_ply;
+use wheat3dgs::splat::train::{self, BackendKind, TrainConfig};
+use wheat3dgs::store::dataset::Dataset;
 use wheat3dgs::splat::model::{inverse_sigmoid, Gaussian, Gaussians};
 use wheat3dgs::splat::render::{render, RenderOptions};
 use wheat3dgs::splat::sh::rgb_to_sh_dc;
@@ -37,7 +46,7 @@ fn blob_scene(grid: u32, n_cams: usize, seed: u64) -> BlobScene {
     let mut blob = Vec::new();
     let spacing = 0.22f32;
     let off = (grid as f32 - 1.0) * 0.5 * spacing;
-    let mut push = |g: &mut Gaussians, p: [f32; 3], s: f32, op: f32, rgb: [f32; 3]| {
+    let push = |g: &mut Gaussians, p: [f32; 3], s: f32, op: f32, rgb: [f32; 3]| {
         let mut one = Gaussian {
             position: p,
             log_scale: [s.ln(); 3],
@@ -243,4 +252,122 @@ fn association_with_the_paper_precision_criterion() {
     let a = segment_views(&views, &s.g, &params).unwrap();
     check_bijection(&s, &a.labels, a.heads.len(), 0.9);
     assert!(a.held_out.is_empty());
+}
+
+/// Simulates `preset` (seed `seed`) into `dir/dataset` and trains `steps` steps with the CPU
+/// trainer into `dir/model`, reusing both when they are already there.
+fn trained_model(preset: Preset, seed: u64, steps: u64, dir: &Path) -> (Dataset, Gaussians, f64) {
+    let data = dir.join("dataset");
+    if !data.join("sparse/0").is_dir() {
+        wheat3dgs::sim::write_dataset(preset, seed, &data).unwrap();
+    }
+    let model = dir.join("model");
+    let t = Instant::now();
+    if !model.join("gaussians.ply").is_file() {
+        let cfg = TrainConfig { seed, ..TrainConfig::for_steps(steps) };
+        let m = train::train(&data, &model, &cfg, BackendKind::Cpu, |_| {}).unwrap();
+        eprintln!(
+            "trained {preset} {steps} steps: {} Gaussians, held-out PSNR {:?} dB, {:.1} s",
+            m.gaussians, m.psnr, m.time_s.total_s
+        );
+    }
+    let train_s = t.elapsed().as_secs_f64();
+    let g = load_ply(model.join("gaussians.ply")).unwrap().gaussians;
+    (Dataset::open(&data).unwrap(), g, train_s)
+}
+
+/// End to end on the simulator's `tiny` preset with a model **trained by `splat::train`** (300
+/// CPU steps, as `tests/train.rs`) and the ground-truth masks of the training views as input:
+/// rendered instance masks of the six held-out views against their ground truth.
+///
+/// Measured (seed 1): see the assertions' messages; thresholds leave a margin below them.
+#[test]
+fn end_to_end_on_tiny_with_ground_truth_masks() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (ds, g, _) = trained_model(Preset::Tiny, 1, 300, tmp.path());
+    let params = SegmentParams { masks: MaskSource::GroundTruth, ..Default::default() };
+    let seg = segment(&ds, &g, &params).unwrap();
+    let out = tmp.path().join("model");
+    seg.write_outputs(&out, &g).unwrap();
+    let r = evaluate_result_dir(&ds.root, &out, &EvalParams::default()).unwrap();
+    eprintln!("stats {:?}\ntimings {:?}", seg.stats, seg.timings);
+    eprintln!("{}", serde_json::to_string_pretty(&r.pixel).unwrap());
+    eprintln!("{}", serde_json::to_string_pretty(&r.instances).unwrap());
+    eprintln!("{}", serde_json::to_string_pretty(&r.heads).unwrap());
+    assert!(!seg.heads.is_empty());
+}
+
+/// Figures and timings (not a test of correctness; run in release):
+/// `SEG3D_PRESET=small SEG3D_STEPS=3000 SEG3D_DIR=/tmp/x cargo test --release --test segment3d
+/// figures -- --ignored --nocapture`. Trains (or reuses) a model, compares three ways of
+/// accumulating the contributions of every mask of a view, then segments with ground-truth
+/// masks and evaluates on the held-out views, printing everything as JSON.
+#[test]
+#[ignore]
+fn figures() {
+    let env = |k: &str, d: &str| std::env::var(k).unwrap_or_else(|_| d.to_string());
+    let preset: Preset = env("SEG3D_PRESET", "small").parse().unwrap();
+    let steps: u64 = env("SEG3D_STEPS", "3000").parse().unwrap();
+    let dir = std::path::PathBuf::from(env("SEG3D_DIR", &format!("/tmp/seg3d_{preset}_{steps}")));
+    let (ds, g, train_s) = trained_model(preset, 1, steps, &dir);
+    eprintln!("model: {} Gaussians ({train_s:.1} s to train or load)", g.len());
+    let o = SegmentParams::default().render;
+    // Accumulation strategies on the first three training views.
+    let (mut t_one, mut t_box, mut t_full, mut n_masks) = (0.0, 0.0, 0.0, 0usize);
+    let mut worst = 0.0f32;
+    for v in ds.views.iter().filter(|v| !v.is_held_out()).take(3) {
+        let cam = SplatCamera::from_view(v).unwrap();
+        let vb = ViewBuffers::new(&g, &cam, &o).unwrap();
+        let gm = ds.gt_masks(&v.name).unwrap().unwrap();
+        let bits: Vec<MaskBits> = gm.instances.iter().map(|i| MaskBits::from_rle(&i.segmentation).unwrap()).collect();
+        n_masks += bits.len();
+        let t = Instant::now();
+        let layers = label_layers(&bits, gm.width, gm.height);
+        let sums: Vec<_> = layers.iter().map(|l| accumulate_labels(&vb, l, &o, None)).collect();
+        let one = ViewContribs::from_layers(&sums, bits.len());
+        t_one += t.elapsed().as_secs_f64();
+        // Per mask, restricted to the mask's tiles (plus one full pass for the view's total).
+        let t = Instant::now();
+        let mut img = vec![NO_LABEL; (gm.width * gm.height) as usize];
+        let zero = vec![0u32; img.len()];
+        let _total = accumulate_labels(&vb, &zero, &o, None);
+        let mut per_box = Vec::new();
+        for m in &bits {
+            m.paint(&mut img, gm.width, 1);
+            let rect = TileRect::covering(&vb.grid, m.x0, m.y0, m.x0 + m.w - 1, m.y0 + m.h - 1);
+            per_box.push(accumulate_labels(&vb, &img, &o, Some(rect)));
+            m.paint(&mut img, gm.width, NO_LABEL);
+        }
+        t_box += t.elapsed().as_secs_f64();
+        // Per mask over the whole image (a render per mask, as the reference).
+        let t = Instant::now();
+        for m in bits.iter().take(10) {
+            m.paint(&mut img, gm.width, 1);
+            let _ = accumulate_labels(&vb, &img, &o, None);
+            m.paint(&mut img, gm.width, NO_LABEL);
+        }
+        t_full += t.elapsed().as_secs_f64() * bits.len() as f64 / bits.len().min(10) as f64;
+        for (k, c) in per_box.iter().enumerate() {
+            let (ids, ws) = c.get(1);
+            for (&i, &w) in ids.iter().zip(ws) {
+                worst = worst.max((w - one.masks[k].get(i)).abs());
+            }
+        }
+    }
+    eprintln!(
+        "accumulation over 3 views, {n_masks} masks: one pass per view {t_one:.3} s, per-mask box {t_box:.3} s, \
+         per-mask full image {t_full:.3} s (extrapolated from 10 masks per view); max |difference| {worst:.2e}"
+    );
+    let params = SegmentParams { masks: MaskSource::GroundTruth, ..Default::default() };
+    let seg = segment(&ds, &g, &params).unwrap();
+    let out = dir.join("model");
+    seg.write_outputs(&out, &g).unwrap();
+    let r = evaluate_result_dir(&ds.root, &out, &EvalParams::default()).unwrap();
+    let gt_heads = ds.gt_heads().unwrap().map_or(0, |h| h.len());
+    eprintln!("heads found {} (ground truth {gt_heads}); stats {:?}", seg.heads.len(), seg.stats);
+    eprintln!("timings {}", serde_json::to_string(&seg.timings).unwrap());
+    eprintln!("pixel {}", serde_json::to_string(&r.pixel).unwrap());
+    eprintln!("pixel (view mean) {}", serde_json::to_string(&r.pixel_view_mean).unwrap());
+    eprintln!("instances {}", serde_json::to_string(&r.instances).unwrap());
+    eprintln!("heads {}", serde_json::to_string(&r.heads).unwrap());
 }

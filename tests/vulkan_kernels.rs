@@ -16,19 +16,19 @@ use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use wheat3dgs::geometry::{Intrinsics, Pose};
+use wheat3dgs::splat::adam::{AdamConfig, AdamState, LearningRates, ParamGroup};
 use wheat3dgs::splat::camera::SplatCamera;
+use wheat3dgs::splat::loss::{self, LAMBDA_DSSIM};
 use wheat3dgs::splat::model::{Gaussian, Gaussians, SH_STRIDE};
 use wheat3dgs::splat::project::project;
+use wheat3dgs::splat::project::ProjectedGrads;
+use wheat3dgs::splat::raster;
 use wheat3dgs::splat::render::{self, RenderOptions};
 use wheat3dgs::splat::sh::rgb_to_sh_dc;
 use wheat3dgs::splat::tiles::{self, TileGrid};
-use wheat3dgs::splat::project::ProjectedGrads;
-use wheat3dgs::splat::adam::{AdamConfig, AdamState, LearningRates, ParamGroup};
-use wheat3dgs::splat::loss::{self, LAMBDA_DSSIM};
-use wheat3dgs::splat::raster;
 use wheat3dgs::splat::vulkan::kernels::{
-    DeviceGaussianGrads, DeviceGaussians, DeviceIntersections, DeviceProjected, DeviceProjectedGrads, DeviceRaster, Kernels,
-    LossScratch, ScanScratch, SORT_BLOCK,
+    DeviceGaussianGrads, DeviceGaussians, DeviceIntersections, DeviceProjected, DeviceProjectedGrads,
+    DeviceRaster, Kernels, LossScratch, ScanScratch, SORT_BLOCK,
 };
 use wheat3dgs::splat::vulkan::{devices, DeviceSelector, VulkanContext, VulkanError, VulkanRenderer};
 
@@ -61,7 +61,15 @@ fn gpu() -> Option<&'static Gpu> {
 }
 
 fn camera(w: u32, h: u32, f: f64, eye: [f64; 3]) -> SplatCamera {
-    let k = Intrinsics { width: w, height: h, fx: f, fy: f * 1.05, cx: w as f64 / 2.0 - 0.3, cy: h as f64 / 2.0 + 0.2, dist: [0.0; 5] };
+    let k = Intrinsics {
+        width: w,
+        height: h,
+        fx: f,
+        fy: f * 1.05,
+        cx: w as f64 / 2.0 - 0.3,
+        cy: h as f64 / 2.0 + 0.2,
+        dist: [0.0; 5],
+    };
     let pose = Pose::look_at(Vector3::new(eye[0], eye[1], eye[2]), Vector3::new(0.0, 0.0, 0.1), Vector3::z());
     SplatCamera::new(&k, &pose).expect("valid test camera")
 }
@@ -79,7 +87,12 @@ fn random_scene(seed: u64, n: usize, half: f32, log_scale: (f32, f32), sh_rest: 
                 rng.gen_range(log_scale.0..log_scale.1),
                 rng.gen_range(log_scale.0..log_scale.1),
             ],
-            rotation: [rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0)],
+            rotation: [
+                rng.gen_range(-1.0..1.0),
+                rng.gen_range(-1.0..1.0),
+                rng.gen_range(-1.0..1.0),
+                rng.gen_range(-1.0..1.0),
+            ],
             opacity_logit: rng.gen_range(-4.0..4.0),
             sh: [0.0; SH_STRIDE],
         };
@@ -111,7 +124,12 @@ fn assert_close(what: &str, got: &[f32], want: &[f32], rel: f32, abs: f32) {
         }
     }
     let i = worst.0;
-    assert!(worst.1 <= 0.0, "{what}[{i}]: GPU {} vs CPU {} (tolerance {rel} rel + {abs} abs)", got[i], want[i]);
+    assert!(
+        worst.1 <= 0.0,
+        "{what}[{i}]: GPU {} vs CPU {} (tolerance {rel} rel + {abs} abs)",
+        got[i],
+        want[i]
+    );
 }
 
 #[test]
@@ -189,14 +207,22 @@ fn check_projection(seed: u64, n: usize, opts: &RenderOptions) {
 #[test]
 fn projection_matches_cpu_at_every_sh_degree() {
     for degree in 0..=3 {
-        check_projection(100 + degree as u64, 1500, &RenderOptions { sh_degree: degree, ..Default::default() });
+        check_projection(
+            100 + degree as u64,
+            1500,
+            &RenderOptions { sh_degree: degree, ..Default::default() },
+        );
     }
 }
 
 #[test]
 fn projection_matches_cpu_without_alpha_cutoff() {
     // alpha_min = 0: infinite extents, nothing culled by opacity.
-    check_projection(7, 800, &RenderOptions { alpha_min: 0.0, background: [0.2, 0.3, 0.4], ..Default::default() });
+    check_projection(
+        7,
+        800,
+        &RenderOptions { alpha_min: 0.0, background: [0.2, 0.3, 0.4], ..Default::default() },
+    );
 }
 
 #[test]
@@ -235,7 +261,13 @@ fn radix_sort_matches_cpu_sort_exactly() {
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     // Sizes around the 2048-key block, one with a two-level histogram scan (> 64 blocks);
     // few distinct depths make many equal keys (stability).
-    for (m, tiles, distinct) in [(2usize, 1u64, 4u32), (2047, 7, 50), (2049, 300, 100_000), (40_000, 300, 30), (150_001, 4800, 1_000_000)] {
+    for (m, tiles, distinct) in [
+        (2usize, 1u64, 4u32),
+        (2047, 7, 50),
+        (2049, 300, 100_000),
+        (40_000, 300, 30),
+        (150_001, 4800, 1_000_000),
+    ] {
         let (keys, vals) = random_pairs(&mut rng, m, tiles, distinct);
         let key_bits = 32 + (64 - (tiles - 1).leading_zeros());
         let (mut want_k, mut want_v) = (keys.clone(), vals.clone());
@@ -297,7 +329,11 @@ fn check_intersections(seed: u64, n: usize, w: u32, h: u32, opts: &RenderOptions
     let kb = if in_b { &isect.keys_b } else { &isect.keys_a };
     assert_eq!(g.ctx.download::<u64>(kb, m).unwrap(), want.keys, "sorted keys");
     assert_eq!(g.ctx.download::<u32>(&isect.gids_sorted, m).unwrap(), want.gaussian_ids, "sorted ids");
-    assert_eq!(g.ctx.download::<u32>(&isect.tile_ranges, 2 * grid.num_tiles()).unwrap(), want.tile_ranges, "ranges");
+    assert_eq!(
+        g.ctx.download::<u32>(&isect.tile_ranges, 2 * grid.num_tiles()).unwrap(),
+        want.tile_ranges,
+        "ranges"
+    );
 }
 
 #[test]
@@ -315,7 +351,12 @@ fn intersections_without_alpha_cutoff_cover_every_tile() {
 /// Stages 2–4 on the GPU for the projected Gaussians `dp`: count, scan, read the 4-byte total,
 /// allocate, emit, sort, ranges. Returns the buffers, the intersection count and where the sort
 /// left its result.
-fn gpu_intersect(g: &Gpu, dp: &DeviceProjected, grid: &TileGrid, alpha_min: f32) -> (DeviceIntersections, usize, bool) {
+fn gpu_intersect(
+    g: &Gpu,
+    dp: &DeviceProjected,
+    grid: &TileGrid,
+    alpha_min: f32,
+) -> (DeviceIntersections, usize, bool) {
     let n = dp.n;
     let probe = DeviceIntersections::new(&g.ctx, n, 1, grid.num_tiles()).unwrap();
     g.ctx
@@ -354,11 +395,53 @@ struct RasterCase {
 }
 
 const RASTER_CASES: [RasterCase; 3] = [
-    RasterCase { seed: 41, n: 2500, w: 96, h: 80, opts: RenderOptions { sh_degree: 3, background: [0.0; 3], near: 0.01, dilation: 0.3, alpha_min: 1.0 / 255.0, alpha_max: 0.99, t_min: 1e-4 } },
+    RasterCase {
+        seed: 41,
+        n: 2500,
+        w: 96,
+        h: 80,
+        opts: RenderOptions {
+            sh_degree: 3,
+            background: [0.0; 3],
+            near: 0.01,
+            dilation: 0.3,
+            alpha_min: 1.0 / 255.0,
+            alpha_max: 0.99,
+            t_min: 1e-4,
+        },
+    },
     // Partial edge tiles, coloured background, dense enough for early stops.
-    RasterCase { seed: 42, n: 3000, w: 100, h: 70, opts: RenderOptions { sh_degree: 1, background: [0.3, 0.6, 0.9], near: 0.01, dilation: 0.3, alpha_min: 1.0 / 255.0, alpha_max: 0.99, t_min: 1e-2 } },
+    RasterCase {
+        seed: 42,
+        n: 3000,
+        w: 100,
+        h: 70,
+        opts: RenderOptions {
+            sh_degree: 1,
+            background: [0.3, 0.6, 0.9],
+            near: 0.01,
+            dilation: 0.3,
+            alpha_min: 1.0 / 255.0,
+            alpha_max: 0.99,
+            t_min: 1e-2,
+        },
+    },
     // No cut-off: every Gaussian reaches every pixel of the image.
-    RasterCase { seed: 43, n: 200, w: 48, h: 40, opts: RenderOptions { sh_degree: 2, background: [0.1, 0.2, 0.3], near: 0.01, dilation: 0.3, alpha_min: 0.0, alpha_max: 0.99, t_min: 1e-4 } },
+    RasterCase {
+        seed: 43,
+        n: 200,
+        w: 48,
+        h: 40,
+        opts: RenderOptions {
+            sh_degree: 2,
+            background: [0.1, 0.2, 0.3],
+            near: 0.01,
+            dilation: 0.3,
+            alpha_min: 0.0,
+            alpha_max: 0.99,
+            t_min: 1e-4,
+        },
+    },
 ];
 
 #[test]
@@ -381,7 +464,11 @@ fn rasterize_matches_cpu() {
         assert_close("final_t", &got.final_t, &want.final_t, 0.0, 1e-4);
         assert_eq!(got.n_contrib, want.n_contrib, "seed {}: n_contrib", c.seed);
         let saturated = want.final_t.iter().filter(|&&t| t < 0.05).count();
-        assert!(saturated > 0 && saturated < want.final_t.len(), "seed {}: {saturated} saturated pixels", c.seed);
+        assert!(
+            saturated > 0 && saturated < want.final_t.len(),
+            "seed {}: {saturated} saturated pixels",
+            c.seed
+        );
     }
 }
 
@@ -414,7 +501,18 @@ fn rasterize_backward_matches_cpu() {
         g.ctx
             .run(|r| {
                 g.k.rasterize(r, &dp, &di.sorted(in_b), &grid, &c.opts, &out);
-                g.k.rasterize_backward(r, &dp, &di.sorted(in_b), &di.offsets, &grid, &c.opts, &out, &dv, &ig, &pg);
+                g.k.rasterize_backward(
+                    r,
+                    &dp,
+                    &di.sorted(in_b),
+                    &di.offsets,
+                    &grid,
+                    &c.opts,
+                    &out,
+                    &dv,
+                    &ig,
+                    &pg,
+                );
             })
             .unwrap();
         let got = pg.download(&g.ctx).unwrap();
@@ -478,7 +576,9 @@ fn fused_l1_dssim_loss_and_gradient_match_cpu() {
         g.ctx.run(|r| g.k.loss(r, &di, &dt, &grid, lambda, &scratch, &dg)).unwrap();
         let res: Vec<f32> = g.ctx.download(&scratch.result, 3).unwrap();
         // Scalars: 1e-5 absolute (f32 per-tile sums vs the CPU's f64 sums).
-        for (name, got, want) in [("loss", res[0], want.loss), ("l1", res[1], want.l1), ("ssim", res[2], want.ssim)] {
+        for (name, got, want) in
+            [("loss", res[0], want.loss), ("l1", res[1], want.l1), ("ssim", res[2], want.ssim)]
+        {
             assert!((got - want).abs() < 1e-5, "{w}x{h} {name}: GPU {got} vs CPU {want}");
         }
         let grad: Vec<f32> = g.ctx.download(&dg, img.len()).unwrap();
@@ -500,7 +600,8 @@ fn adam_matches_cpu_with_split_sh_learning_rates() {
         let dv = g.ctx.buffer_from("v", &vec![0.0f32; n]).unwrap();
         let mut st = AdamState::new(n);
         for step in 1..=3u64 {
-            let grads: Vec<f32> = (0..n).map(|_| rng.gen_range(-1.0..1.0) * 10f32.powi(rng.gen_range(-6..2))).collect();
+            let grads: Vec<f32> =
+                (0..n).map(|_| rng.gen_range(-1.0..1.0) * 10f32.powi(rng.gen_range(-6..2))).collect();
             g.ctx.upload(&dgr, &grads).unwrap();
             let lrs = sh.then_some((2.5e-3, 1.25e-4));
             st.update(&mut params, &grads, &cfg, |i| match lrs {
@@ -576,7 +677,8 @@ fn renderer_forward_and_backward_match_the_cpu_renderer() {
         ("means2d", &gg.means2d, &gw.means2d),
     ] {
         let scale = max_abs(b);
-        let bad = a.iter().zip(b.iter()).filter(|(x, y)| (*x - *y).abs() > 1e-3 * y.abs() + 1e-3 * scale).count();
+        let bad =
+            a.iter().zip(b.iter()).filter(|(x, y)| (*x - *y).abs() > 1e-3 * y.abs() + 1e-3 * scale).count();
         assert!(bad as f64 <= 5e-3 * b.len() as f64, "{name}: {bad} of {} outside tolerance", b.len());
     }
 }
@@ -610,10 +712,24 @@ fn train_step_equals_its_parts_and_reduces_the_loss() {
     let mut b = VulkanRenderer::new(&g.ctx, &start).unwrap();
     let s = b.train_step(&cam, &opts, &target, LAMBDA_DSSIM, &cfg, &lr).unwrap();
     assert_eq!([s.loss, s.l1, s.ssim], parts_loss);
-    assert_eq!(a.model().unwrap(), b.model().unwrap(), "fused step differs from its parts");
+    // Bitwise (the scene holds NaN positions, which `==` would reject).
+    let bits = |g: &Gaussians| -> Vec<u32> {
+        [&g.positions, &g.log_scales, &g.rotations, &g.opacity_logits, &g.sh]
+            .iter()
+            .flat_map(|v| v.iter().map(|x| x.to_bits()))
+            .collect()
+    };
+    assert!(bits(&a.model().unwrap()) == bits(&b.model().unwrap()), "fused step differs from its parts");
     assert_eq!(a.adam_state(ParamGroup::Sh).unwrap(), b.adam_state(ParamGroup::Sh).unwrap());
     // The loss matches the CPU loss of the same image.
-    let cpu = loss::loss_and_grad(&render::render(&start, &cam, &opts).unwrap().raster.image, &target, w, h, LAMBDA_DSSIM).unwrap();
+    let cpu = loss::loss_and_grad(
+        &render::render(&start, &cam, &opts).unwrap().raster.image,
+        &target,
+        w,
+        h,
+        LAMBDA_DSSIM,
+    )
+    .unwrap();
     assert!((s.loss - cpu.loss).abs() < 1e-3 * cpu.loss, "{} vs {}", s.loss, cpu.loss);
     // Thirty more steps reduce the loss by a third.
     let mut last = s.loss;
@@ -621,5 +737,79 @@ fn train_step_equals_its_parts_and_reduces_the_loss() {
         last = b.train_step(&cam, &opts, &target, LAMBDA_DSSIM, &cfg, &lr).unwrap().loss;
     }
     assert!(last < 0.67 * s.loss, "loss {} -> {last}", s.loss);
-    assert!(b.backward(&vec![0.0; target.len()]).is_err(), "no backward after an update without a forward pass");
+    assert!(
+        b.backward(&vec![0.0; target.len()]).is_err(),
+        "no backward after an update without a forward pass"
+    );
+}
+
+/// Milliseconds per call of `f`, mean over `reps` calls after one warm-up call.
+fn time_ms(reps: u32, mut f: impl FnMut()) -> f64 {
+    f();
+    let t = std::time::Instant::now();
+    for _ in 0..reps {
+        f();
+    }
+    t.elapsed().as_secs_f64() * 1e3 / reps as f64
+}
+
+#[test]
+#[ignore = "benchmark: cargo test --release --test vulkan_kernels -- --ignored --nocapture bench"]
+fn bench_training_step_320x240() {
+    let Some(g) = gpu() else { return };
+    let (w, h) = (320u32, 240u32);
+    let cam = camera(w, h, 288.0, [0.6, -2.4, 1.2]);
+    let opts = RenderOptions::default();
+    let cfg = AdamConfig::default();
+    let lr = LearningRates::default();
+    eprintln!("device: {}", g.ctx.info());
+    for n in [5_000usize, 20_000] {
+        let scene = random_scene(1000 + n as u64, n, 1.1, (-4.2, -3.0), 0.1);
+        let target = render::render(&random_scene(2000 + n as u64, n, 1.1, (-4.2, -3.0), 0.1), &cam, &opts)
+            .unwrap()
+            .raster
+            .image;
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let v_image: Vec<f32> = (0..target.len()).map(|_| rng.gen_range(-1e-5..1e-5)).collect();
+        // GPU: forward + backward (upload of v_image, 4-byte readback), then full train steps.
+        let mut rr = VulkanRenderer::new(&g.ctx, &scene).unwrap();
+        let gpu_fb = time_ms(5, || {
+            rr.render(&cam, &opts).unwrap();
+            rr.backward(&v_image).unwrap();
+        });
+        let mut stats = Vec::new();
+        let gpu_step =
+            time_ms(5, || stats.push(rr.train_step(&cam, &opts, &target, LAMBDA_DSSIM, &cfg, &lr).unwrap()));
+        // CPU reference, same process (WHEAT_BENCH_GPU_ONLY=1 skips it, for kernel tuning).
+        if std::env::var("WHEAT_BENCH_GPU_ONLY").as_deref() == Ok("1") {
+            let stages: Vec<String> =
+                stats.last().unwrap().timings.marks.iter().map(|(l, ms)| format!("{l} {ms:.1}")).collect();
+            eprintln!("N={n}: GPU forward+backward {gpu_fb:.1} ms, train step {gpu_step:.1} ms | {}", stages.join(", "));
+            continue;
+        }
+        let cpu_fb = time_ms(2, || {
+            let f = render::render(&scene, &cam, &opts).unwrap();
+            render::backward(&scene, &cam, &opts, &f, &v_image).unwrap();
+        });
+        let mut model = scene.clone();
+        let mut adam = wheat3dgs::splat::adam::GaussianAdam::new(n, cfg, lr);
+        let cpu_step = time_ms(2, || {
+            let f = render::render(&model, &cam, &opts).unwrap();
+            let l = loss::loss_and_grad(f.image(), &target, w, h, LAMBDA_DSSIM).unwrap();
+            let gr = render::backward(&model, &cam, &opts, &f, &l.grad).unwrap();
+            adam.step(&mut model, &gr).unwrap();
+        });
+        let last = stats.last().unwrap();
+        let stages: Vec<String> = last.timings.marks.iter().map(|(l, ms)| format!("{l} {ms:.1}")).collect();
+        eprintln!(
+            "N={n} {w}x{h}: {} intersections | forward+backward: GPU {gpu_fb:.1} ms, CPU {cpu_fb:.1} ms ({:.1}x) | \
+             train step (+loss, Adam): GPU {gpu_step:.1} ms = {:.2} steps/s, CPU {cpu_step:.1} ms ({:.1}x) | GPU stages (ms): {}",
+            last.intersections,
+            cpu_fb / gpu_fb,
+            1e3 / gpu_step,
+            cpu_step / gpu_step,
+            stages.join(", ")
+        );
+        assert!(last.loss.is_finite());
+    }
 }

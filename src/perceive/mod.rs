@@ -82,6 +82,8 @@ pub enum PerceiveError {
     Config(String),
     #[error(transparent)]
     Store(#[from] StoreError),
+    #[error("masks: {0}")]
+    Mask(#[from] crate::store::masks::MaskError),
 }
 
 /// One detected head: its box (pixel edges, `[x0, y0, x1, y1]`), score, class, and — for

@@ -220,7 +220,7 @@ impl Model {
 
     /// An error of a run of this model.
     pub fn run_error(&self, e: impl std::fmt::Display) -> PerceiveError {
-        PerceiveError::Inference { role: self.role, path: self.path.clone(), msg: one_line(e) }
+        run_error(self.role, &self.path, e)
     }
 
     /// A signature mismatch of this model.
@@ -231,6 +231,11 @@ impl Model {
         };
         PerceiveError::Signature { role: self.role, path: self.path.clone(), what, expected: expected.into(), found }
     }
+}
+
+/// An error of a run of the model `role` at `path`.
+pub fn run_error(role: &'static str, path: &Path, e: impl std::fmt::Display) -> PerceiveError {
+    PerceiveError::Inference { role, path: path.to_path_buf(), msg: one_line(e) }
 }
 
 /// A tensor outlet as `(name, element type, shape)`; `None` for non-tensors. Dynamic

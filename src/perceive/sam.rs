@@ -31,7 +31,7 @@ use serde::{Deserialize, Serialize};
 
 use super::boxes::BBox;
 use super::letterbox::{sam_encoder_input, sam_resize_size, tiles, Tile};
-use super::runtime::{shape_fits, tensor_sig, Model, RuntimeConfig};
+use super::runtime::{run_error, shape_fits, tensor_sig, Model, RuntimeConfig};
 use super::{Detection, LocalMask, PerceiveError, Segmenter};
 
 /// SAM's input side.
@@ -196,15 +196,13 @@ impl SamSegmenter {
         let s = SAM_SIZE as usize;
         let input = TensorRef::from_array_view(([1usize, 3, s, s], &t[..])).map_err(|e| self.encoder.run_error(e))?;
         self.encoder_runs += 1;
-        let outputs = self
-            .encoder
-            .session
-            .run(ort::inputs![self.enc_input.as_str() => input])
-            .map_err(|e| self.encoder.run_error(e))?;
-        let (shape, data) =
-            outputs[self.enc_output].try_extract_tensor::<f32>().map_err(|e| self.encoder.run_error(e))?;
+        let Model { session, role, path } = &mut self.encoder;
+        let (role, path) = (*role, path.as_path());
+        let outputs =
+            session.run(ort::inputs![self.enc_input.as_str() => input]).map_err(|e| run_error(role, path, e))?;
+        let (shape, data) = outputs[self.enc_output].try_extract_tensor::<f32>().map_err(|e| run_error(role, path, e))?;
         if shape.iter().map(|&d| d as usize).ne(EMBED_SHAPE.iter().copied()) {
-            return Err(self.encoder.run_error(format!("embedding has shape {:?}, expected [1,256,64,64]", &shape[..])));
+            return Err(run_error(role, path, format!("embedding has shape {:?}, expected [1,256,64,64]", &shape[..])));
         }
         Ok(data.to_vec())
     }
@@ -226,9 +224,9 @@ impl SamSegmenter {
             Tensor::from_array(([2usize], vec![h as f32, w as f32])).map_err(err)?.into()
         };
         self.decoder_runs += 1;
-        let outputs = self
-            .decoder
-            .session
+        let Model { session, role, path } = &mut self.decoder;
+        let (role, path) = (*role, path.as_path());
+        let outputs = session
             .run(ort::inputs![
                 "image_embeddings" => emb_t,
                 "point_coords" => coords_t,
@@ -237,15 +235,14 @@ impl SamSegmenter {
                 "has_mask_input" => has_t,
                 "orig_im_size" => size_v,
             ])
-            .map_err(|e| self.decoder.run_error(e))?;
-        let (ishape, iou) =
-            outputs["iou_predictions"].try_extract_tensor::<f32>().map_err(|e| self.decoder.run_error(e))?;
-        let (mshape, masks) = outputs["masks"].try_extract_tensor::<f32>().map_err(|e| self.decoder.run_error(e))?;
+            .map_err(|e| run_error(role, path, e))?;
+        let (ishape, iou) = outputs["iou_predictions"].try_extract_tensor::<f32>().map_err(|e| run_error(role, path, e))?;
+        let (mshape, masks) = outputs["masks"].try_extract_tensor::<f32>().map_err(|e| run_error(role, path, e))?;
         let plane = w as usize * h as usize;
         let m = masks.len() / plane.max(1);
         if mshape.len() != 4 || mshape[2] != i64::from(h) || mshape[3] != i64::from(w) || m == 0 || ishape.len() != 2
         {
-            return Err(self.decoder.run_error(format!(
+            return Err(run_error(role, path, format!(
                 "masks have shape {:?} and iou_predictions {:?}, expected [1,M,{h},{w}] and [1,M]",
                 &mshape[..],
                 &ishape[..]

@@ -24,7 +24,7 @@ use serde::{Deserialize, Serialize};
 
 use super::boxes::{merge_tiles, nms, BBox, ScoredBox, TileBox};
 use super::letterbox::{flip_chw, tiles, to_chw, Letterbox};
-use super::runtime::{shape_fits, tensor_sig, Model, RuntimeConfig};
+use super::runtime::{run_error, shape_fits, tensor_sig, Model, RuntimeConfig};
 use super::{Detection, Detector, PerceiveError};
 
 /// When to tile a frame.
@@ -207,17 +207,16 @@ impl YoloV5Detector {
         let s = self.size as usize;
         let input = TensorRef::from_array_view(([1usize, 3, s, s], chw)).map_err(|e| self.model.run_error(e))?;
         self.runs += 1;
-        let outputs = self
-            .model
-            .session
-            .run(ort::inputs![self.input_name.as_str() => input])
-            .map_err(|e| self.model.run_error(e))?;
-        let (shape, data) = outputs[0].try_extract_tensor::<f32>().map_err(|e| self.model.run_error(e))?;
+        let Model { session, role, path } = &mut self.model;
+        let (role, path) = (*role, path.as_path());
+        let outputs =
+            session.run(ort::inputs![self.input_name.as_str() => input]).map_err(|e| run_error(role, path, e))?;
+        let (shape, data) = outputs[0].try_extract_tensor::<f32>().map_err(|e| run_error(role, path, e))?;
         if shape.len() != 3 || shape[0] != 1 || shape[2] < 6 {
             let found: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
             return Err(PerceiveError::Signature {
-                role: self.model.role,
-                path: self.model.path.clone(),
+                role,
+                path: path.to_path_buf(),
                 what: "outputs",
                 expected: "output 0 of shape [1,N,5+classes] at run time".into(),
                 found: format!("[{}]", found.join(",")),

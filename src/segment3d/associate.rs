@@ -297,7 +297,7 @@ impl Ctx<'_> {
             open.retain(|u| !new.iter().any(|m| m.0 == *u));
             matched.extend_from_slice(&new);
             sel = self.lift(&matched);
-            if rounds > self.p.max_refine_rounds || open.is_empty() || sel.is_empty() {
+            if rounds >= self.p.max_refine_rounds || open.is_empty() || sel.is_empty() {
                 break;
             }
         }
@@ -449,5 +449,56 @@ fn commit(
     }
     for &(v, k) in &g.masks {
         in_pool[v][k] = false;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn grown(sel: std::ops::Range<u32>, masks: Vec<(usize, usize)>) -> Grown {
+        Grown { masks, selection: sel.collect(), rounds: 1 }
+    }
+
+    #[test]
+    fn merge_check_follows_the_reference_rule() {
+        let p = AssociateParams::default();
+        let mut labels = vec![0u32; 40];
+        let mut heads = Vec::new();
+        let mut stats = AssociationStats::default();
+        let mut pool = vec![vec![true; 4]; 3];
+        // Head 1: Gaussians 0..10.
+        commit(&mut labels, &mut heads, &mut stats, &mut pool, (0, 0), grown(0..10, vec![(0, 0), (1, 0)]), &p);
+        assert_eq!((heads.len(), stats.heads_created), (1, 1));
+        assert!(!pool[0][0] && !pool[1][0] && pool[2][0]);
+        // 10 of 11 (91 %) already head 1: merges, its masks join head 1, Gaussian 10 becomes 1.
+        commit(&mut labels, &mut heads, &mut stats, &mut pool, (2, 0), grown(0..11, vec![(2, 0), (1, 0)]), &p);
+        assert_eq!((heads.len(), stats.merged), (1, 1));
+        assert_eq!(heads[0].masks, vec![(0, 0), (1, 0), (2, 0)]);
+        assert_eq!(heads[0].merged_seeds, 1);
+        assert!(labels[..11].iter().all(|&l| l == 1));
+        // Half labelled: a new head 2 that takes over Gaussians 7..11 (overwrite, as the reference).
+        commit(&mut labels, &mut heads, &mut stats, &mut pool, (0, 1), grown(7..15, vec![(0, 1), (1, 1)]), &p);
+        assert_eq!(heads.len(), 2);
+        assert!(labels[..7].iter().all(|&l| l == 1) && labels[7..15].iter().all(|&l| l == 2));
+        // All labelled but split 5 / 5 between heads 1 and 2 (best 50 % < 60 %): a new head 3.
+        commit(&mut labels, &mut heads, &mut stats, &mut pool, (0, 2), grown(2..12, vec![(0, 2)]), &p);
+        assert_eq!(heads.len(), 3);
+        assert_eq!(stats.merged, 1);
+        assert!(labels[2..12].iter().all(|&l| l == 3) && labels[..2] == [1, 1]);
+    }
+
+    #[test]
+    fn parameters_out_of_range_are_refused_by_name() {
+        for (p, field) in [
+            (AssociateParams { criterion: MatchCriterion::Iou(1.5), ..Default::default() }, "criterion"),
+            (AssociateParams { background_bias: f32::NAN, ..Default::default() }, "background_bias"),
+            (AssociateParams { merge_overlap: -0.1, ..Default::default() }, "merge_overlap"),
+            (AssociateParams { alpha_threshold: 1.0, ..Default::default() }, "alpha_threshold"),
+        ] {
+            let e = p.validate().unwrap_err();
+            assert!(e.starts_with(field), "{e}");
+        }
+        assert!(AssociateParams::default().validate().is_ok());
     }
 }

@@ -249,7 +249,11 @@ impl TrainConfig {
             return bad("densify.split_count", "at least 1", "0".into());
         }
         if !(d.split_scale_divisor >= 1.0 && d.split_scale_divisor.is_finite()) {
-            return bad("densify.split_scale_divisor", "a finite value >= 1", d.split_scale_divisor.to_string());
+            return bad(
+                "densify.split_scale_divisor",
+                "a finite value >= 1",
+                d.split_scale_divisor.to_string(),
+            );
         }
         if self.max_gaussians == Some(0) {
             return bad("max_gaussians", "at least 1 (or no cap)", "0".into());
@@ -275,7 +279,10 @@ mod tests {
         let c = TrainConfig::reference();
         assert_eq!(c.steps, 15_000);
         let d = c.densify;
-        assert_eq!((d.from_step, d.until_step, d.interval, d.opacity_reset_interval), (500, 11_000, 100, 3_000));
+        assert_eq!(
+            (d.from_step, d.until_step, d.interval, d.opacity_reset_interval),
+            (500, 11_000, 100, 3_000)
+        );
         assert_eq!((d.grad_threshold, d.percent_dense, d.min_opacity), (2e-4, 0.01, 0.005));
         assert_eq!(d.max_screen_size, Some(20.0));
         assert_eq!((c.sh_degree_interval, c.position_lr_steps), (1_000, 30_000));
@@ -302,7 +309,8 @@ mod tests {
     #[test]
     fn sh_degree_rises_one_per_interval_up_to_the_max() {
         let c = TrainConfig::reference();
-        let got: Vec<u32> = [1, 999, 1_000, 1_999, 2_000, 3_000, 9_000].iter().map(|&s| c.sh_degree_at(s)).collect();
+        let got: Vec<u32> =
+            [1, 999, 1_000, 1_999, 2_000, 3_000, 9_000].iter().map(|&s| c.sh_degree_at(s)).collect();
         assert_eq!(got, [0, 0, 1, 1, 2, 3, 3]);
         let c = TrainConfig { max_sh_degree: 1, ..TrainConfig::reference() };
         assert_eq!(c.sh_degree_at(5_000), 1);
@@ -312,12 +320,18 @@ mod tests {
     fn validate_names_the_field() {
         let cases: Vec<(TrainConfig, &str)> = vec![
             (TrainConfig { steps: 0, ..Default::default() }, "steps: expected at least 1, found 0"),
-            (TrainConfig { max_gaussians: Some(0), ..Default::default() }, "max_gaussians: expected at least 1"),
+            (
+                TrainConfig { max_gaussians: Some(0), ..Default::default() },
+                "max_gaussians: expected at least 1",
+            ),
             (
                 TrainConfig { lambda_dssim: 1.5, ..Default::default() },
                 "lambda_dssim: expected 0..=1, found 1.5",
             ),
-            (TrainConfig { scene_extent: Some(-1.0), ..Default::default() }, "scene_extent: expected a positive"),
+            (
+                TrainConfig { scene_extent: Some(-1.0), ..Default::default() },
+                "scene_extent: expected a positive",
+            ),
             (
                 {
                     let mut c = TrainConfig::default();

@@ -71,9 +71,11 @@ pub fn densify_and_prune(
 ) -> Result<DensifyOutcome, ModelError> {
     g.validate()?;
     let n = g.len();
-    for (buffer, found) in
-        [("stats.grad_accum", stats.grad_accum.len()), ("stats.denom", stats.denom.len()), ("stats.max_radii", stats.max_radii.len())]
-    {
+    for (buffer, found) in [
+        ("stats.grad_accum", stats.grad_accum.len()),
+        ("stats.denom", stats.denom.len()),
+        ("stats.max_radii", stats.max_radii.len()),
+    ] {
         if found != n {
             return Err(ModelError::BufferLength { buffer, expected: n, found, n, per: 1 });
         }
@@ -89,7 +91,8 @@ pub fn densify_and_prune(
         .map(|i| {
             let low = opacity[i] < cfg.min_opacity;
             let big = size_prune
-                && (cfg.max_screen_size.is_some_and(|px| stats.max_radii[i] as f32 > px) || max_scale(i) > world_limit);
+                && (cfg.max_screen_size.is_some_and(|px| stats.max_radii[i] as f32 > px)
+                    || max_scale(i) > world_limit);
             if low || big {
                 Action::Prune
             } else {
@@ -123,8 +126,8 @@ pub fn densify_and_prune(
                 candidates.push((i, Action::Clone, 1));
             }
         } else if s > dense_limit {
-            let children_pruned = opacity[i] < cfg.min_opacity
-                || (size_prune && s / cfg.split_scale_divisor > world_limit);
+            let children_pruned =
+                opacity[i] < cfg.min_opacity || (size_prune && s / cfg.split_scale_divisor > world_limit);
             if children_pruned {
                 actions[i] = Action::Prune;
             } else {
@@ -163,7 +166,8 @@ pub fn densify_and_prune(
         for &i in &splits {
             let mut child = g.get(i);
             let s = g.scale(i);
-            let z: [f32; 3] = [rng.sample(StandardNormal), rng.sample(StandardNormal), rng.sample(StandardNormal)];
+            let z: [f32; 3] =
+                [rng.sample(StandardNormal), rng.sample(StandardNormal), rng.sample(StandardNormal)];
             let local = [s[0] * z[0], s[1] * z[1], s[2] * z[2]];
             let r = g.rotation_matrix(i).unwrap_or([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]);
             for a in 0..3 {
@@ -246,7 +250,10 @@ mod tests {
             for a in 0..3 {
                 assert!((ch.log_scale[a] - (parent.log_scale[a] - 1.6f32.ln())).abs() < 1e-6);
             }
-            assert_eq!((ch.rotation, ch.opacity_logit, ch.sh), (parent.rotation, parent.opacity_logit, parent.sh));
+            assert_eq!(
+                (ch.rotation, ch.opacity_logit, ch.sh),
+                (parent.rotation, parent.opacity_logit, parent.sh)
+            );
             // The offset, rotated into the Gaussian's frame, is within 5 sigma on each axis.
             let d: Vec<f32> = (0..3).map(|a| ch.position[a] - parent.position[a]).collect();
             let s = m.scale(1);
@@ -269,7 +276,8 @@ mod tests {
         let out = run(&m, &stats(&vec![1e-3; n], &vec![1; n]), false, None);
         assert_eq!(out.model.len(), 2 * n);
         for a in 0..3 {
-            let v: Vec<f64> = (0..2 * n).map(|j| (out.model.positions[3 * j + a] - big.position[a]) as f64).collect();
+            let v: Vec<f64> =
+                (0..2 * n).map(|j| (out.model.positions[3 * j + a] - big.position[a]) as f64).collect();
             let mean = v.iter().sum::<f64>() / v.len() as f64;
             let sd = (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / v.len() as f64).sqrt();
             let sigma = (big.log_scale[a] as f64).exp();
@@ -363,9 +371,17 @@ mod tests {
     fn mismatched_statistics_are_an_error() {
         let m = model(&[gauss(0.0, 0.005, 0.5)]);
         let mut rng = ChaCha8Rng::seed_from_u64(1);
-        let e = densify_and_prune(&m, &DensifyStats::zeros(2), &DensifyConfig::default(), 1.0, false, None, &mut rng)
-            .unwrap_err()
-            .to_string();
+        let e = densify_and_prune(
+            &m,
+            &DensifyStats::zeros(2),
+            &DensifyConfig::default(),
+            1.0,
+            false,
+            None,
+            &mut rng,
+        )
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("stats.grad_accum"), "{e}");
     }
 }

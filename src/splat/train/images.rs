@@ -30,7 +30,15 @@ pub struct ImageCache {
 impl ImageCache {
     /// An empty cache for `n_views` views and a budget of `budget_bytes`.
     pub fn new(n_views: usize, budget_bytes: u64) -> Self {
-        Self { budget: budget_bytes, slots: vec![None; n_views], used: 0, tick: 0, hits: 0, misses: 0, peak_bytes: 0 }
+        Self {
+            budget: budget_bytes,
+            slots: vec![None; n_views],
+            used: 0,
+            tick: 0,
+            hits: 0,
+            misses: 0,
+            peak_bytes: 0,
+        }
     }
 
     pub fn budget_bytes(&self) -> u64 {
@@ -118,7 +126,7 @@ mod tests {
         // 300 bytes per image, budget 700: at most two held.
         let mut c = ImageCache::new(4, 700);
         let mut loads = vec![];
-        let mut get = |c: &mut ImageCache, v: usize, loads: &mut Vec<usize>| {
+        let get = |c: &mut ImageCache, v: usize, loads: &mut Vec<usize>| {
             c.get_with(v, || {
                 loads.push(v);
                 Ok(img(v as u8))

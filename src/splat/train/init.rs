@@ -95,7 +95,8 @@ pub fn from_points(xyz: &[[f32; 3]], rgb: &[[f32; 3]], opacity: f32) -> Gaussian
     let mut g = Gaussians::default();
     g.reserve(xyz.len());
     for ((p, c), s) in xyz.iter().zip(rgb).zip(scales) {
-        let mut gi = Gaussian { position: *p, log_scale: [s.ln(); 3], opacity_logit: logit, ..Gaussian::default() };
+        let mut gi =
+            Gaussian { position: *p, log_scale: [s.ln(); 3], opacity_logit: logit, ..Gaussian::default() };
         for ch in 0..3 {
             gi.sh[ch] = sh::rgb_to_sh_dc(c[ch]);
         }

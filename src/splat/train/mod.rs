@@ -198,12 +198,17 @@ impl<B: Backend> Trainer<B> {
         let cameras = dataset
             .views
             .iter()
-            .map(|v| SplatCamera::from_view(v).map_err(|err| TrainError::Camera { view: v.name.clone(), err }))
+            .map(|v| {
+                SplatCamera::from_view(v).map_err(|err| TrainError::Camera { view: v.name.clone(), err })
+            })
             .collect::<Result<Vec<_>, _>>()?;
         let (held_out, train_views): (Vec<usize>, Vec<usize>) =
             (0..dataset.views.len()).partition(|&i| dataset.views[i].is_held_out());
         if train_views.is_empty() {
-            return Err(TrainError::NoTrainingViews { root: dataset.root.clone(), total: dataset.views.len() });
+            return Err(TrainError::NoTrainingViews {
+                root: dataset.root.clone(),
+                total: dataset.views.len(),
+            });
         }
         if let Some(max) = config.max_gaussians {
             if backend.len() > max {
@@ -437,7 +442,8 @@ impl<B: Backend> Trainer<B> {
     pub fn render_view(&mut self, view: usize) -> Result<Vec<f32>, TrainError> {
         let opts = RenderOptions { sh_degree: self.config.sh_degree_at(self.step), ..self.config.render };
         let cam = self.cameras[view];
-        let img = self.backend.render(&cam, &opts).map_err(|err| TrainError::Backend { step: self.step, err })?;
+        let img =
+            self.backend.render(&cam, &opts).map_err(|err| TrainError::Backend { step: self.step, err })?;
         Ok(img.iter().map(|v| v.clamp(0.0, 1.0)).collect())
     }
 
@@ -467,7 +473,8 @@ pub fn first_non_finite(g: &Gaussians) -> Option<(&'static str, usize, f32)> {
         ("opacity_logits", &g.opacity_logits, 1),
         ("sh", &g.sh, SH_STRIDE),
     ];
-    bufs.iter().find_map(|(name, v, per)| v.iter().position(|x| !x.is_finite()).map(|k| (*name, k / per, v[k])))
+    bufs.iter()
+        .find_map(|(name, v, per)| v.iter().position(|x| !x.is_finite()).map(|k| (*name, k / per, v[k])))
 }
 
 /// Half the diagonal of the bounding box of the model's centres (0 when empty).
@@ -563,7 +570,8 @@ pub fn train(
     let source = init.source;
     match backend {
         BackendKind::Cpu => {
-            let b = CpuBackend::new(init.gaussians, config.adam).map_err(|err| TrainError::Backend { step: 0, err })?;
+            let b = CpuBackend::new(init.gaussians, config.adam)
+                .map_err(|err| TrainError::Backend { step: 0, err })?;
             let trainer = Trainer::new(ds, config.clone(), b)?;
             train_and_write(trainer, source, out_dir, start, on_step)
         }
@@ -592,12 +600,16 @@ pub fn train_and_write<B: Backend>(
         let (w, h) = v.map_or((0, 0), |k| (k.width, k.height));
         write_png(&out_dir.join("renders").join(format!("{}.png", q.view)), img, w, h)?;
     }
-    let model = trainer.backend().gaussians().map_err(|err| TrainError::Backend { step: trainer.steps_done(), err })?;
+    let model = trainer
+        .backend()
+        .gaussians()
+        .map_err(|err| TrainError::Backend { step: trainer.steps_done(), err })?;
     save_ply(out_dir.join("gaussians.ply"), &model, None)?;
     let n = model.len();
     drop(model);
     let mean = |f: fn(&ViewQuality) -> f32| {
-        (!evals.is_empty()).then(|| (evals.iter().map(|(q, _)| f(q) as f64).sum::<f64>() / evals.len() as f64) as f32)
+        (!evals.is_empty())
+            .then(|| (evals.iter().map(|(q, _)| f(q) as f64).sum::<f64>() / evals.len() as f64) as f32)
     };
     let c = trainer.config();
     let d = c.densify;

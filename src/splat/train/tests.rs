@@ -180,7 +180,8 @@ fn sigmoid_of(l: f32) -> f32 {
 fn densification_steps_replace_the_optimiser_step_and_respect_the_budget() {
     let (_d, ds) = scene(true, true);
     let mut cfg = TrainConfig::for_steps(60);
-    cfg.densify = DensifyConfig { from_step: 2, until_step: 60, interval: 4, grad_threshold: 0.0, ..cfg.densify };
+    cfg.densify =
+        DensifyConfig { from_step: 2, until_step: 60, interval: 4, grad_threshold: 0.0, ..cfg.densify };
     cfg.max_gaussians = Some(45);
     let mut t = trainer(&ds, &cfg);
     let mut rounds = 0;

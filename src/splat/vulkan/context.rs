@@ -18,7 +18,9 @@ use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use ash::vk;
-use gpu_allocator::vulkan::{Allocation, AllocationCreateDesc, AllocationScheme, Allocator, AllocatorCreateDesc};
+use gpu_allocator::vulkan::{
+    Allocation, AllocationCreateDesc, AllocationScheme, Allocator, AllocatorCreateDesc,
+};
 use gpu_allocator::MemoryLocation;
 
 use super::VulkanError;
@@ -158,7 +160,9 @@ pub fn select_device(list: &[DeviceInfo], sel: &DeviceSelector) -> Result<usize,
             let mut hits = list.iter().filter(|d| d.name.to_lowercase().contains(&needle));
             match hits.next() {
                 Some(d) => check(d),
-                None => Err(VulkanError::DeviceNotFound { selector: sel.to_string(), available: available() }),
+                None => {
+                    Err(VulkanError::DeviceNotFound { selector: sel.to_string(), available: available() })
+                }
             }
         }
     }
@@ -214,13 +218,12 @@ impl InstanceHandle {
         let v = p.api_version;
         // SAFETY: `pd` comes from this instance.
         let exts = unsafe { inst.enumerate_device_extension_properties(pd) }.unwrap_or_default();
-        let has_push = exts.iter().any(|e| e.extension_name_as_c_str() == Ok(ash::khr::push_descriptor::NAME));
+        let has_push =
+            exts.iter().any(|e| e.extension_name_as_c_str() == Ok(ash::khr::push_descriptor::NAME));
         // SAFETY: `pd` comes from this instance.
         let families = unsafe { inst.get_physical_device_queue_family_properties(pd) };
-        let family = families
-            .iter()
-            .position(|f| f.queue_flags.contains(vk::QueueFlags::COMPUTE))
-            .map(|i| i as u32);
+        let family =
+            families.iter().position(|f| f.queue_flags.contains(vk::QueueFlags::COMPUTE)).map(|i| i as u32);
         let mut why = Vec::new();
         if vk::api_version_major(v) == 1 && vk::api_version_minor(v) < 1 {
             why.push("Vulkan 1.1 or newer required".to_string());
@@ -336,26 +339,40 @@ impl VulkanContext {
         let list: Vec<DeviceInfo> = described.iter().map(|d| d.0.clone()).collect();
         let idx = select_device(&list, sel)?;
         let (info, family) = described[idx].clone();
-        let family = family.ok_or_else(|| VulkanError::Unsuitable { name: info.name.clone(), why: "no compute queue".into() })?;
+        let family = family.ok_or_else(|| VulkanError::Unsuitable {
+            name: info.name.clone(),
+            why: "no compute queue".into(),
+        })?;
         let physical = pds[idx];
         Self::open(inst, physical, family, info)
     }
 
-    fn open(inst: InstanceHandle, physical: vk::PhysicalDevice, family: u32, info: DeviceInfo) -> Result<Self, VulkanError> {
+    fn open(
+        inst: InstanceHandle,
+        physical: vk::PhysicalDevice,
+        family: u32,
+        info: DeviceInfo,
+    ) -> Result<Self, VulkanError> {
         let priorities = [1.0f32];
-        let queue_info = [vk::DeviceQueueCreateInfo::default().queue_family_index(family).queue_priorities(&priorities)];
+        let queue_info =
+            [vk::DeviceQueueCreateInfo::default().queue_family_index(family).queue_priorities(&priorities)];
         let exts = [ash::khr::push_descriptor::NAME.as_ptr()];
-        let create = vk::DeviceCreateInfo::default().queue_create_infos(&queue_info).enabled_extension_names(&exts);
+        let create =
+            vk::DeviceCreateInfo::default().queue_create_infos(&queue_info).enabled_extension_names(&exts);
         let instance = &inst.instance;
         // SAFETY: `physical` belongs to `instance`; the queue family index was reported by it;
         // the enabled extension is supported (checked in `describe`).
-        let device = unsafe { instance.create_device(physical, &create, None) }.map_err(vk_err("vkCreateDevice"))?;
+        let device =
+            unsafe { instance.create_device(physical, &create, None) }.map_err(vk_err("vkCreateDevice"))?;
         let push = ash::khr::push_descriptor::Device::new(instance, &device);
         // SAFETY: queue 0 of `family` was requested above.
         let queue = unsafe { device.get_device_queue(family, 0) };
         // SAFETY: `physical` belongs to `instance`.
         let (props, families) = unsafe {
-            (instance.get_physical_device_properties(physical), instance.get_physical_device_queue_family_properties(physical))
+            (
+                instance.get_physical_device_properties(physical),
+                instance.get_physical_device_queue_family_properties(physical),
+            )
         };
         let timestamps = props.limits.timestamp_compute_and_graphics == vk::TRUE
             && families[family as usize].timestamp_valid_bits > 0;
@@ -365,14 +382,19 @@ impl VulkanContext {
         // SAFETY (this block): plain object creation on a valid device; on error the already
         // created objects are leaked only until the process ends (creation failures are fatal).
         let (cmd_pool, cmd, fence, query_pool) = unsafe {
-            let cmd_pool = device.create_command_pool(&pool_info, None).map_err(vk_err("vkCreateCommandPool"))?;
+            let cmd_pool =
+                device.create_command_pool(&pool_info, None).map_err(vk_err("vkCreateCommandPool"))?;
             let alloc = vk::CommandBufferAllocateInfo::default()
                 .command_pool(cmd_pool)
                 .level(vk::CommandBufferLevel::PRIMARY)
                 .command_buffer_count(1);
             let cmd = device.allocate_command_buffers(&alloc).map_err(vk_err("vkAllocateCommandBuffers"))?[0];
-            let fence = device.create_fence(&vk::FenceCreateInfo::default(), None).map_err(vk_err("vkCreateFence"))?;
-            let qp = vk::QueryPoolCreateInfo::default().query_type(vk::QueryType::TIMESTAMP).query_count(MAX_MARKS);
+            let fence = device
+                .create_fence(&vk::FenceCreateInfo::default(), None)
+                .map_err(vk_err("vkCreateFence"))?;
+            let qp = vk::QueryPoolCreateInfo::default()
+                .query_type(vk::QueryType::TIMESTAMP)
+                .query_count(MAX_MARKS);
             let query_pool = device.create_query_pool(&qp, None).map_err(vk_err("vkCreateQueryPool"))?;
             (cmd_pool, cmd, fence, query_pool)
         };
@@ -429,7 +451,11 @@ impl VulkanContext {
     pub fn upload<T: bytemuck::Pod>(&self, buf: &GpuBuffer, data: &[T]) -> Result<(), VulkanError> {
         let bytes: &[u8] = bytemuck::cast_slice(data);
         if bytes.len() as u64 > buf.size {
-            return Err(VulkanError::BufferTooSmall { name: buf.name.clone(), size: buf.size, needed: bytes.len() as u64 });
+            return Err(VulkanError::BufferTooSmall {
+                name: buf.name.clone(),
+                size: buf.size,
+                needed: bytes.len() as u64,
+            });
         }
         if bytes.is_empty() {
             return Ok(());
@@ -451,7 +477,12 @@ impl VulkanContext {
     }
 
     /// Reads `len` elements of `buf` starting at element `first`.
-    pub fn download_at<T: bytemuck::Pod>(&self, buf: &GpuBuffer, first: usize, len: usize) -> Result<Vec<T>, VulkanError> {
+    pub fn download_at<T: bytemuck::Pod>(
+        &self,
+        buf: &GpuBuffer,
+        first: usize,
+        len: usize,
+    ) -> Result<Vec<T>, VulkanError> {
         let mut out = vec![T::zeroed(); len];
         let bytes: &mut [u8] = bytemuck::cast_slice_mut(&mut out);
         let offset = (first * std::mem::size_of::<T>()) as u64;
@@ -478,8 +509,10 @@ impl VulkanContext {
         // SAFETY: the command buffer and fence belong to this device; the run lock is held, and
         // the previous run waited on the fence, so the command buffer is not in use.
         unsafe {
-            d.reset_command_buffer(inner.cmd, vk::CommandBufferResetFlags::empty()).map_err(vk_err("vkResetCommandBuffer"))?;
-            let begin = vk::CommandBufferBeginInfo::default().flags(vk::CommandBufferUsageFlags::ONE_TIME_SUBMIT);
+            d.reset_command_buffer(inner.cmd, vk::CommandBufferResetFlags::empty())
+                .map_err(vk_err("vkResetCommandBuffer"))?;
+            let begin =
+                vk::CommandBufferBeginInfo::default().flags(vk::CommandBufferUsageFlags::ONE_TIME_SUBMIT);
             d.begin_command_buffer(inner.cmd, &begin).map_err(vk_err("vkBeginCommandBuffer"))?;
             if inner.timestamps {
                 d.cmd_reset_query_pool(inner.cmd, inner.query_pool, 0, MAX_MARKS);
@@ -506,7 +539,12 @@ impl VulkanContext {
             // SAFETY: queries 0..marks.len() were written in this submission, which has
             // completed (fence), so WAIT returns at once.
             unsafe {
-                d.get_query_pool_results(inner.query_pool, 0, &mut ticks, vk::QueryResultFlags::TYPE_64 | vk::QueryResultFlags::WAIT)
+                d.get_query_pool_results(
+                    inner.query_pool,
+                    0,
+                    &mut ticks,
+                    vk::QueryResultFlags::TYPE_64 | vk::QueryResultFlags::WAIT,
+                )
             }
             .map_err(vk_err("vkGetQueryPoolResults"))?;
             let ns = inner.timestamp_period_ns as f64;
@@ -519,7 +557,13 @@ impl VulkanContext {
 
     /// Creates a compute kernel from SPIR-V with `bindings` storage buffers (bindings `0..n` of
     /// set 0) and `push_bytes` bytes of push constants.
-    pub fn kernel(&self, name: &'static str, spirv: &[u8], bindings: u32, push_bytes: u32) -> Result<Kernel, VulkanError> {
+    pub fn kernel(
+        &self,
+        name: &'static str,
+        spirv: &[u8],
+        bindings: u32,
+        push_bytes: u32,
+    ) -> Result<Kernel, VulkanError> {
         Kernel::new(self, name, spirv, bindings, push_bytes)
     }
 }
@@ -549,7 +593,12 @@ impl fmt::Debug for GpuBuffer {
 }
 
 impl GpuBuffer {
-    fn new(ctx: &VulkanContext, name: &str, bytes: u64, location: MemoryLocation) -> Result<Self, VulkanError> {
+    fn new(
+        ctx: &VulkanContext,
+        name: &str,
+        bytes: u64,
+        location: MemoryLocation,
+    ) -> Result<Self, VulkanError> {
         let size = bytes.max(16).div_ceil(16) * 16;
         let range = ctx.info.max_storage_buffer_range as u64;
         if location == MemoryLocation::GpuOnly && size > range {
@@ -557,8 +606,11 @@ impl GpuBuffer {
         }
         let inner = ctx.inner.clone();
         let d = &inner.device;
-        let usage = vk::BufferUsageFlags::STORAGE_BUFFER | vk::BufferUsageFlags::TRANSFER_SRC | vk::BufferUsageFlags::TRANSFER_DST;
-        let info = vk::BufferCreateInfo::default().size(size).usage(usage).sharing_mode(vk::SharingMode::EXCLUSIVE);
+        let usage = vk::BufferUsageFlags::STORAGE_BUFFER
+            | vk::BufferUsageFlags::TRANSFER_SRC
+            | vk::BufferUsageFlags::TRANSFER_DST;
+        let info =
+            vk::BufferCreateInfo::default().size(size).usage(usage).sharing_mode(vk::SharingMode::EXCLUSIVE);
         // SAFETY: valid create info on a valid device.
         let buffer = unsafe { d.create_buffer(&info, None) }.map_err(vk_err("vkCreateBuffer"))?;
         // SAFETY: `buffer` was just created on this device.
@@ -585,7 +637,8 @@ impl GpuBuffer {
         // SAFETY: the allocation satisfies the buffer's requirements (gpu-allocator contract)
         // and is bound once.
         let bound = unsafe { d.bind_buffer_memory(buffer, allocation.memory(), allocation.offset()) };
-        let out = Self { inner: inner.clone(), buffer, allocation: Some(allocation), size, name: name.to_string() };
+        let out =
+            Self { inner: inner.clone(), buffer, allocation: Some(allocation), size, name: name.to_string() };
         bound.map_err(vk_err("vkBindBufferMemory"))?;
         Ok(out)
     }
@@ -602,7 +655,10 @@ impl GpuBuffer {
     /// The host mapping, when the memory is host-visible and coherent (no flush needed).
     fn coherent_ptr(&self) -> Option<std::ptr::NonNull<std::ffi::c_void>> {
         let a = self.allocation.as_ref()?;
-        a.memory_properties().contains(vk::MemoryPropertyFlags::HOST_COHERENT).then_some(a.mapped_ptr()).flatten()
+        a.memory_properties()
+            .contains(vk::MemoryPropertyFlags::HOST_COHERENT)
+            .then_some(a.mapped_ptr())
+            .flatten()
     }
 
     /// Writes `bytes` at the start through the host mapping; `false` when not host-visible.
@@ -621,7 +677,11 @@ impl GpuBuffer {
         // SAFETY: as in `write_mapped` (callers check `offset + out.len() <= size`); the device
         // finished writing (fence waited).
         unsafe {
-            std::ptr::copy_nonoverlapping(ptr.as_ptr().cast::<u8>().add(offset as usize), out.as_mut_ptr(), out.len())
+            std::ptr::copy_nonoverlapping(
+                ptr.as_ptr().cast::<u8>().add(offset as usize),
+                out.as_mut_ptr(),
+                out.len(),
+            )
         };
         true
     }
@@ -657,7 +717,13 @@ impl fmt::Debug for Kernel {
 }
 
 impl Kernel {
-    fn new(ctx: &VulkanContext, name: &'static str, spirv: &[u8], bindings: u32, push_bytes: u32) -> Result<Self, VulkanError> {
+    fn new(
+        ctx: &VulkanContext,
+        name: &'static str,
+        spirv: &[u8],
+        bindings: u32,
+        push_bytes: u32,
+    ) -> Result<Self, VulkanError> {
         let words = ash::util::read_spv(&mut std::io::Cursor::new(spirv))
             .map_err(|e| VulkanError::Shader { name, msg: e.to_string() })?;
         let inner = ctx.inner.clone();
@@ -674,12 +740,17 @@ impl Kernel {
         let set_info = vk::DescriptorSetLayoutCreateInfo::default()
             .flags(vk::DescriptorSetLayoutCreateFlags::PUSH_DESCRIPTOR_KHR)
             .bindings(&binds);
-        let ranges = [vk::PushConstantRange::default().stage_flags(vk::ShaderStageFlags::COMPUTE).offset(0).size(push_bytes)];
+        let ranges = [vk::PushConstantRange::default()
+            .stage_flags(vk::ShaderStageFlags::COMPUTE)
+            .offset(0)
+            .size(push_bytes)];
         // SAFETY (this block): object creation on a valid device from valid create infos; the
         // SPIR-V was produced and validated by naga at build time; the shader module is
         // destroyed once the pipeline exists (allowed by the spec).
         unsafe {
-            let set_layout = d.create_descriptor_set_layout(&set_info, None).map_err(vk_err("vkCreateDescriptorSetLayout"))?;
+            let set_layout = d
+                .create_descriptor_set_layout(&set_info, None)
+                .map_err(vk_err("vkCreateDescriptorSetLayout"))?;
             let layouts = [set_layout];
             let mut pl = vk::PipelineLayoutCreateInfo::default().set_layouts(&layouts);
             if push_bytes > 0 {
@@ -701,7 +772,10 @@ impl Kernel {
                 Err((_, e)) => {
                     d.destroy_pipeline_layout(layout, None);
                     d.destroy_descriptor_set_layout(set_layout, None);
-                    return Err(VulkanError::Shader { name, msg: format!("vkCreateComputePipelines failed: {e}") });
+                    return Err(VulkanError::Shader {
+                        name,
+                        msg: format!("vkCreateComputePipelines failed: {e}"),
+                    });
                 }
             };
             Ok(Self { inner: inner.clone(), name, set_layout, layout, pipeline, bindings, push_bytes })
@@ -759,7 +833,15 @@ impl Recorder<'_> {
             )];
         // SAFETY: the command buffer is in the recording state for the life of the recorder.
         unsafe {
-            inner.device.cmd_pipeline_barrier(inner.cmd, stages, stages, vk::DependencyFlags::empty(), &mb, &[], &[])
+            inner.device.cmd_pipeline_barrier(
+                inner.cmd,
+                stages,
+                stages,
+                vk::DependencyFlags::empty(),
+                &mb,
+                &[],
+                &[],
+            )
         };
     }
 
@@ -793,7 +875,13 @@ impl Recorder<'_> {
         // the push range matches the layout's.
         unsafe {
             inner.device.cmd_bind_pipeline(inner.cmd, vk::PipelineBindPoint::COMPUTE, k.pipeline);
-            inner.push.cmd_push_descriptor_set(inner.cmd, vk::PipelineBindPoint::COMPUTE, k.layout, 0, &writes);
+            inner.push.cmd_push_descriptor_set(
+                inner.cmd,
+                vk::PipelineBindPoint::COMPUTE,
+                k.layout,
+                0,
+                &writes,
+            );
             if !push.is_empty() {
                 inner.device.cmd_push_constants(inner.cmd, k.layout, vk::ShaderStageFlags::COMPUTE, 0, push);
             }
@@ -817,7 +905,14 @@ impl Recorder<'_> {
 
     /// Copies `bytes` bytes from byte `src_offset` of `src` to byte `dst_offset` of `dst`
     /// (clipped to both buffers).
-    pub fn copy_region(&mut self, src: &GpuBuffer, src_offset: u64, dst: &GpuBuffer, dst_offset: u64, bytes: u64) {
+    pub fn copy_region(
+        &mut self,
+        src: &GpuBuffer,
+        src_offset: u64,
+        dst: &GpuBuffer,
+        dst_offset: u64,
+        bytes: u64,
+    ) {
         let bytes = bytes.min(src.size.saturating_sub(src_offset)).min(dst.size.saturating_sub(dst_offset));
         if bytes == 0 {
             return;
@@ -840,8 +935,74 @@ impl Recorder<'_> {
         // SAFETY: recording state; the query index is below the pool size and was reset at
         // the start of this command buffer.
         unsafe {
-            inner.device.cmd_write_timestamp(inner.cmd, vk::PipelineStageFlags::BOTTOM_OF_PIPE, inner.query_pool, self.marks.len() as u32)
+            inner.device.cmd_write_timestamp(
+                inner.cmd,
+                vk::PipelineStageFlags::BOTTOM_OF_PIPE,
+                inner.query_pool,
+                self.marks.len() as u32,
+            )
         };
         self.marks.push(label);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn dev(index: usize, name: &str, kind: DeviceKind, unsuitable: Option<&str>) -> DeviceInfo {
+        DeviceInfo {
+            index,
+            name: name.into(),
+            kind,
+            api_version: (1, 3, 0),
+            subgroup_size: 32,
+            max_shared_memory: 48 * 1024,
+            max_storage_buffer_range: u32::MAX,
+            unsuitable: unsuitable.map(String::from),
+        }
+    }
+
+    #[test]
+    fn device_selector_parses_index_name_and_auto() {
+        assert_eq!("".parse::<DeviceSelector>().unwrap(), DeviceSelector::Auto);
+        assert_eq!(" AUTO ".parse::<DeviceSelector>().unwrap(), DeviceSelector::Auto);
+        assert_eq!("2".parse::<DeviceSelector>().unwrap(), DeviceSelector::Index(2));
+        assert_eq!("llvmpipe".parse::<DeviceSelector>().unwrap(), DeviceSelector::Name("llvmpipe".into()));
+    }
+
+    #[test]
+    fn auto_selection_prefers_discrete_then_integrated_and_skips_unusable() {
+        let list = [
+            dev(0, "llvmpipe (LLVM 15)", DeviceKind::Cpu, None),
+            dev(1, "Intel Iris Xe", DeviceKind::Integrated, None),
+            dev(2, "NVIDIA RTX", DeviceKind::Discrete, Some("VK_KHR_push_descriptor missing")),
+            dev(3, "AMD Radeon", DeviceKind::Discrete, None),
+        ];
+        assert_eq!(select_device(&list, &DeviceSelector::Auto).unwrap(), 3);
+        assert_eq!(select_device(&list[..3], &DeviceSelector::Auto).unwrap(), 1);
+        assert_eq!(select_device(&list[..1], &DeviceSelector::Auto).unwrap(), 0);
+        // By index and by case-insensitive name substring.
+        assert_eq!(select_device(&list, &DeviceSelector::Index(0)).unwrap(), 0);
+        assert_eq!(select_device(&list, &DeviceSelector::Name("radeon".into())).unwrap(), 3);
+        // Explicitly choosing an unusable device says why.
+        let e = select_device(&list, &DeviceSelector::Index(2)).unwrap_err().to_string();
+        assert!(e.contains("NVIDIA RTX") && e.contains("push_descriptor"), "{e}");
+        let e = select_device(&list, &DeviceSelector::Name("quadro".into())).unwrap_err().to_string();
+        assert!(e.contains("--device \"quadro\"") && e.contains("[3] AMD Radeon"), "{e}");
+        let e = select_device(&list, &DeviceSelector::Index(9)).unwrap_err().to_string();
+        assert!(e.contains("no Vulkan device matches --device 9"), "{e}");
+        assert!(matches!(select_device(&[], &DeviceSelector::Auto), Err(VulkanError::NoDevice)));
+        let only_bad = [dev(0, "old", DeviceKind::Discrete, Some("Vulkan 1.1 or newer required"))];
+        let e = select_device(&only_bad, &DeviceSelector::Auto).unwrap_err().to_string();
+        assert!(e.contains("no usable Vulkan device") && e.contains("Vulkan 1.1"), "{e}");
+    }
+
+    #[test]
+    fn grid_splits_large_dispatches() {
+        assert_eq!(grid_1d(10), [10, 1, 1]);
+        assert_eq!(grid_1d(65_535), [65_535, 1, 1]);
+        let g = grid_1d(200_000);
+        assert!(g[0] <= 65_535 && g[0] * g[1] >= 200_000, "{g:?}");
     }
 }

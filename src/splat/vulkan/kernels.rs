@@ -56,9 +56,8 @@ impl Push {
     }
     /// Pads with zeros to a multiple of 16 bytes (the shaders' structs are vec4-aligned).
     fn done(mut self) -> Vec<u8> {
-        while self.0.len() % 16 != 0 {
-            self.0.push(0);
-        }
+        let padded = self.0.len().next_multiple_of(16);
+        self.0.resize(padded, 0);
         self.0
     }
 }
@@ -186,7 +185,14 @@ impl Kernels {
     }
 
     /// Stage 1: [`crate::splat::project::project`] into `out` (sized for `g.len()`).
-    pub fn project(&self, r: &mut Recorder<'_>, g: &DeviceGaussians, cam: &SplatCamera, opts: &RenderOptions, out: &DeviceProjected) {
+    pub fn project(
+        &self,
+        r: &mut Recorder<'_>,
+        g: &DeviceGaussians,
+        cam: &SplatCamera,
+        opts: &RenderOptions,
+        out: &DeviceProjected,
+    ) {
         let b = [
             &g.positions,
             &g.log_scales,
@@ -205,14 +211,28 @@ impl Kernels {
     }
 
     /// Stage 2a: tiles touched per Gaussian into `counts` (`n` entries).
-    pub fn count_tiles(&self, r: &mut Recorder<'_>, p: &DeviceProjected, grid: &TileGrid, alpha_min: f32, counts: &GpuBuffer) {
+    pub fn count_tiles(
+        &self,
+        r: &mut Recorder<'_>,
+        p: &DeviceProjected,
+        grid: &TileGrid,
+        alpha_min: f32,
+        counts: &GpuBuffer,
+    ) {
         let b = [&p.means2d, &p.conics, &p.extents, &p.radii, &p.opacities, counts];
         r.dispatch(&self.intersect_count, &b, &tile_push(grid, p.n, alpha_min), groups(p.n, 64));
     }
 
     /// Exclusive prefix sum of the first `n` u32 of `input` into `output[0..=n]`
     /// (`output[n]` = total), with `scratch` planned for at least `n + 1` elements.
-    pub fn scan(&self, r: &mut Recorder<'_>, input: &GpuBuffer, output: &GpuBuffer, n: usize, scratch: &ScanScratch) {
+    pub fn scan(
+        &self,
+        r: &mut Recorder<'_>,
+        input: &GpuBuffer,
+        output: &GpuBuffer,
+        n: usize,
+        scratch: &ScanScratch,
+    ) {
         self.scan_level(r, input, output, n, n + 1, scratch, 0);
     }
 
@@ -238,7 +258,14 @@ impl Kernels {
 
     /// Stage 2c: emits the intersections of every Gaussian (`offsets` from [`Self::scan`] of
     /// the counts) into `isect.keys_a`, `isect.vals_a` (slots) and `isect.gids_unsorted`.
-    pub fn emit(&self, r: &mut Recorder<'_>, p: &DeviceProjected, grid: &TileGrid, alpha_min: f32, isect: &DeviceIntersections) {
+    pub fn emit(
+        &self,
+        r: &mut Recorder<'_>,
+        p: &DeviceProjected,
+        grid: &TileGrid,
+        alpha_min: f32,
+        isect: &DeviceIntersections,
+    ) {
         let b = [
             &p.means2d,
             &p.conics,
@@ -265,8 +292,11 @@ impl Kernels {
         let passes = key_bits.min(64).div_ceil(RADIX_BITS);
         let mut in_b = false;
         for pass in 0..passes {
-            let (ki, vi, ko, vo) =
-                if in_b { (s.keys_b, s.vals_b, s.keys_a, s.vals_a) } else { (s.keys_a, s.vals_a, s.keys_b, s.vals_b) };
+            let (ki, vi, ko, vo) = if in_b {
+                (s.keys_b, s.vals_b, s.keys_a, s.vals_a)
+            } else {
+                (s.keys_a, s.vals_a, s.keys_b, s.vals_b)
+            };
             let push = Push::default().u(m as u32).u(pass * RADIX_BITS).u(blocks as u32).done();
             r.dispatch(&self.sort_count, &[ki, s.hist], &push, grid_1d(blocks as u32));
             self.scan_level(r, s.hist, s.hist_scan, 16 * blocks, 16 * blocks, s.scratch, 0);
@@ -290,7 +320,12 @@ impl Kernels {
     ) {
         r.fill(ranges, 0);
         let push = Push::default().u(m as u32).done();
-        r.dispatch(&self.tile_ranges, &[keys, slots, gids_unsorted, ranges, gids_sorted], &push, groups(m, 256));
+        r.dispatch(
+            &self.tile_ranges,
+            &[keys, slots, gids_unsorted, ranges, gids_sorted],
+            &push,
+            groups(m, 256),
+        );
     }
 }
 
@@ -350,10 +385,13 @@ impl Kernels {
             v_image,
             isect_grads,
         ];
+        r.mark("isect_zero");
         r.dispatch(&self.rasterize_backward, &b, &raster_push(grid, opts), grid_1d(grid.num_tiles() as u32));
+        r.mark("raster_backward");
         let push = Push::default().u(p.n as u32).done();
         let b = [offsets, isect_grads, &out.means2d, &out.conics, &out.colors, &out.opacities];
         r.dispatch(&self.isect_reduce, &b, &push, groups(p.n, 64));
+        r.mark("isect_reduce");
     }
 
     /// Stage 6b: [`crate::splat::project::project_backward`] into `out`.
@@ -420,9 +458,12 @@ impl Kernels {
         let g3 = [tiles[0], tiles[1], 3];
         let b = [img, target, &scratch.g_m, &scratch.g_xx, &scratch.g_xy, &scratch.partials];
         r.dispatch(&self.ssim_forward, &b, &push, g3);
+        r.mark("ssim_forward");
         let b = [img, target, &scratch.g_m, &scratch.g_xx, &scratch.g_xy, grad];
         r.dispatch(&self.ssim_backward, &b, &push, g3);
+        r.mark("ssim_backward");
         r.dispatch(&self.loss_finalize, &[&scratch.partials, &scratch.result], &push, [1, 1, 1]);
+        r.mark("loss_finalize");
     }
 
     /// One Adam update ([`crate::splat::adam::AdamState::update`]) of the first `n` elements of
@@ -524,7 +565,10 @@ impl ScanScratch {
         let mut n = capacity.max(1);
         loop {
             let blocks = n.div_ceil(SCAN_BLOCK);
-            levels.push((ctx.buffer("scan sums", bytes_f32(blocks))?, ctx.buffer("scan offsets", bytes_f32(blocks))?));
+            levels.push((
+                ctx.buffer("scan sums", bytes_f32(blocks))?,
+                ctx.buffer("scan offsets", bytes_f32(blocks))?,
+            ));
             if blocks <= 1 {
                 break;
             }
@@ -674,7 +718,12 @@ pub struct DeviceIntersections {
 }
 
 impl DeviceIntersections {
-    pub fn new(ctx: &VulkanContext, n: usize, capacity: usize, num_tiles: usize) -> Result<Self, VulkanError> {
+    pub fn new(
+        ctx: &VulkanContext,
+        n: usize,
+        capacity: usize,
+        num_tiles: usize,
+    ) -> Result<Self, VulkanError> {
         let cap = capacity.max(1);
         let blocks = cap.div_ceil(SORT_BLOCK);
         Ok(Self {

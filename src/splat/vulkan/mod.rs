@@ -1,13 +1,29 @@
 //! Vulkan compute backend of the splat engine (ash + gpu-allocator, WGSL shaders compiled to
-//! SPIR-V by naga in `build.rs`). It mirrors the CPU reference stage by stage on the same flat
-//! buffers (see [`super`]'s stage table), and every kernel is tested against its CPU function
-//! (`tests/vulkan_kernels.rs`).
+//! SPIR-V by naga in `build.rs`, so no shader compiler is needed on the system). It mirrors the
+//! CPU reference stage by stage on the same flat buffers (see [`super`]'s stage table), and
+//! every kernel is tested against its CPU function (`tests/vulkan_kernels.rs`).
 //!
-//! * [`context`]: loader, device listing and selection ([`devices`], [`DeviceSelector`]),
-//!   compute queue, buffers, kernels, command recording and timing.
-//! * [`kernels`]: the pipelines and one function per stage that records it.
+//! * [`context`]: loader, device listing and selection ([`devices`], [`DeviceSelector`], which
+//!   parses a `--device` value: `auto`, an index or a name substring), compute queue, buffers,
+//!   kernels (push descriptors + push constants), command recording and timestamp timing.
+//! * [`kernels`]: the pipelines, the device-side buffer sets, one recording function per stage.
 //! * [`renderer`]: [`VulkanRenderer`], the device-resident forward / backward / loss / Adam API
-//!   the trainer uses.
+//!   the trainer uses (two submissions and 16 bytes of readback per training step).
+//!
+//! Design for software and hardware devices alike (lavapipe: subgroups of 8, 32 KiB shared
+//! memory, 128 MiB storage buffers, two cores):
+//! * **No float atomics at all.** The raster backward reduces each tile's per-pixel terms in
+//!   shared memory (subgroup sums, then the subgroups' partials in a fixed order) and writes one
+//!   9-float record per tile-Gaussian intersection at the intersection's emission slot; since a
+//!   Gaussian's slots are contiguous and in tile order, a per-Gaussian pass sums them without
+//!   atomics, in the CPU's order. So `shaderBufferFloat32AtomicAdd` is never needed (nothing to
+//!   fall back from) and gradients are deterministic run to run. The only atomics are integer
+//!   ones on shared memory (sort histograms, the rasterizer's early-stop and max-`n_contrib`
+//!   counters).
+//! * Fused passes where it pays: tile ranges + sorted-id gather, L1 + SSIM + gradient in two
+//!   tiled passes, the whole step in one command buffer after the 4-byte intersection count.
+//! * Limits: at most `max_storage_buffer_range / 36` intersections per view (3.7 M on lavapipe;
+//!   a clear [`VulkanError::BufferTooLarge`] beyond), subgroups of at least 8.
 //!
 //! The loader is opened at run time (`ash`'s `loaded` feature): without `libvulkan` or without
 //! a usable device, [`VulkanContext::new`] returns a [`VulkanError`] saying what to install, so
@@ -18,7 +34,8 @@ pub mod kernels;
 pub mod renderer;
 
 pub use context::{
-    devices, select_device, DeviceInfo, DeviceKind, DeviceSelector, GpuBuffer, Kernel, Recorder, RunTimings, VulkanContext,
+    devices, select_device, DeviceInfo, DeviceKind, DeviceSelector, GpuBuffer, Kernel, Recorder, RunTimings,
+    VulkanContext,
 };
 pub use renderer::{StepStats, VulkanRenderer};
 

@@ -10,8 +10,8 @@
 
 use super::context::{GpuBuffer, RunTimings, VulkanContext};
 use super::kernels::{
-    DeviceGaussianGrads, DeviceGaussians, DeviceIntersections, DeviceProjected, DeviceProjectedGrads, DeviceRaster,
-    Kernels, LossScratch, ISECT_GRAD_STRIDE,
+    DeviceGaussianGrads, DeviceGaussians, DeviceIntersections, DeviceProjected, DeviceProjectedGrads,
+    DeviceRaster, Kernels, LossScratch, ISECT_GRAD_STRIDE,
 };
 use super::VulkanError;
 use crate::splat::adam::{AdamConfig, AdamState, GaussianAdam, LearningRates, ParamGroup};
@@ -47,8 +47,13 @@ struct DeviceAdam {
     step: u64,
 }
 
-const GROUPS: [ParamGroup; 5] =
-    [ParamGroup::Positions, ParamGroup::LogScales, ParamGroup::Rotations, ParamGroup::OpacityLogits, ParamGroup::Sh];
+const GROUPS: [ParamGroup; 5] = [
+    ParamGroup::Positions,
+    ParamGroup::LogScales,
+    ParamGroup::Rotations,
+    ParamGroup::OpacityLogits,
+    ParamGroup::Sh,
+];
 
 fn group_len(group: ParamGroup, n: usize) -> usize {
     match group {
@@ -80,7 +85,8 @@ pub struct StepStats {
     /// Tile-Gaussian intersections of the view.
     pub intersections: usize,
     /// GPU time per stage of the main submission (labels: `emit`, `sort`, `ranges`,
-    /// `rasterize`, `loss`, `raster_backward`, `project_backward`, `adam`) and its wall time.
+    /// `rasterize`, `ssim_forward`, `ssim_backward`, `loss_finalize`, `isect_zero`,
+    /// `raster_backward`, `isect_reduce`, `project_backward`, `adam`) and its wall time.
     pub timings: RunTimings,
 }
 
@@ -159,7 +165,12 @@ impl VulkanRenderer {
     /// [`GaussianAdam::gather`]); it must be for [`Self::len`] Gaussians.
     pub fn set_adam_state(&mut self, adam: &GaussianAdam) -> Result<(), VulkanError> {
         if adam.len() != self.model.n {
-            return Err(RenderError::Length { what: "optimiser state (Gaussians)", expected: self.model.n, found: adam.len() }.into());
+            return Err(RenderError::Length {
+                what: "optimiser state (Gaussians)",
+                expected: self.model.n,
+                found: adam.len(),
+            }
+            .into());
         }
         let ctx = self.k.context();
         for (group, (m, v)) in GROUPS.iter().zip(&self.adam.moments) {
@@ -199,7 +210,11 @@ impl VulkanRenderer {
 
     /// Submission 1 of a forward pass: projection, tile counts, scan. Returns the intersection
     /// count (a 4-byte readback) after making sure the intersection buffers can hold it.
-    fn forward_prepare(&mut self, cam: &SplatCamera, opts: &RenderOptions) -> Result<(TileGrid, usize), VulkanError> {
+    fn forward_prepare(
+        &mut self,
+        cam: &SplatCamera,
+        opts: &RenderOptions,
+    ) -> Result<(TileGrid, usize), VulkanError> {
         cam.validate()?;
         opts.validate()?;
         self.ensure_image(cam)?;
@@ -311,7 +326,6 @@ impl VulkanRenderer {
             &self.isect_grads,
             &self.pgrads,
         );
-        r.mark("raster_backward");
         self.k.project_backward(r, &self.model, &f.cam, &f.opts, &self.pgrads, &self.grads);
         r.mark("project_backward");
     }
@@ -328,7 +342,9 @@ impl VulkanRenderer {
         check_target(target, img)?;
         let ctx = self.k.context();
         ctx.upload(&img.target, target)?;
-        ctx.run(|r| self.k.loss(r, &img.raster.image, &img.target, &img.grid, lambda_dssim, &img.loss, &img.v_image))?;
+        ctx.run(|r| {
+            self.k.loss(r, &img.raster.image, &img.target, &img.grid, lambda_dssim, &img.loss, &img.v_image)
+        })?;
         let v: Vec<f32> = ctx.download(&img.loss.result, 3)?;
         Ok([v[0], v[1], v[2]])
     }
@@ -357,7 +373,15 @@ impl VulkanRenderer {
         for (i, group) in GROUPS.iter().enumerate() {
             let (m, v) = &self.adam.moments[i];
             let split = (*group == ParamGroup::Sh).then_some((lr.sh_dc, lr.sh_rest));
-            self.k.adam(r, [params[i], grads[i], m, v], group_len(*group, n), cfg, self.adam.step, rates[i], split);
+            self.k.adam(
+                r,
+                [params[i], grads[i], m, v],
+                group_len(*group, n),
+                cfg,
+                self.adam.step,
+                rates[i],
+                split,
+            );
         }
         r.mark("adam");
     }
@@ -384,7 +408,6 @@ impl VulkanRenderer {
             r.mark("start");
             in_b = forward_rest(&self.k, r, &self.proj, &self.isect, &grid, opts, m, &img.raster);
             self.k.loss(r, &img.raster.image, &img.target, &grid, lambda_dssim, &img.loss, &img.v_image);
-            r.mark("loss");
             let f = ForwardState { cam: *cam, opts: *opts, intersections: m, sorted_in_b: in_b };
             self.record_backward(r, &f, img);
             self.record_adam(r, cfg, lr);
@@ -422,7 +445,15 @@ fn forward_rest(
     let in_b = k.sort(r, &isect.sort_buffers(), m, grid.key_bits());
     r.mark("sort");
     let slots = isect.sorted(in_b).slots;
-    k.tile_ranges(r, isect.sorted_keys(in_b), slots, &isect.gids_unsorted, &isect.tile_ranges, &isect.gids_sorted, m);
+    k.tile_ranges(
+        r,
+        isect.sorted_keys(in_b),
+        slots,
+        &isect.gids_unsorted,
+        &isect.tile_ranges,
+        &isect.gids_sorted,
+        m,
+    );
     r.mark("ranges");
     k.rasterize(r, proj, &isect.sorted(in_b), grid, opts, raster);
     r.mark("rasterize");

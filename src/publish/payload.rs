@@ -1,0 +1,623 @@
+//! The JSON payloads of the MQTT contract (DESIGN.md §6): the plot summary
+//! (`wheat3dgs.plot-summary/1`, also written as `<result>/summary.json`), `state`, `stats` and
+//! `events`.
+//!
+//! Times are RFC 3339 in UTC (`2026-06-12T01:00:00.250Z`). Missing numbers are `null`: a row
+//! statistic that needs more heads than the row has (sd of one head), an ANOVA that cannot be
+//! computed, an F statistic that is infinite (every row constant, means differ; p is then 0).
+//!
+//! Example summary (one row shown):
+//! ```json
+//! {"schema":"wheat3dgs.plot-summary/1","msg_id":"fip-1:20260612T0100Z:plot_07",
+//!  "scan_id":"20260612T0100Z","plot_id":"plot_07","captured_at":"2026-06-12T01:00:00Z",
+//!  "n_views":36,"n_heads":42,
+//!  "rows":[{"row":1,"genotype":"CH Nara","n_heads":21,
+//!           "length_cm":{"mean":8.1,"sd":0.9,"median":8.0},
+//!           "width_cm":{"mean":1.1,"sd":0.1,"median":1.1},
+//!           "volume_cm3":{"mean":5.2,"sd":1.0,"median":5.0}}],
+//!  "anova":{"length_cm":{"F":8.0,"p":0.006},"width_cm":null,"volume_cm3":{"F":2.1,"p":0.2}},
+//!  "quality":{"psnr":27.5,"ssim":0.81,"views_used":34,"cameras_missing":[7]},
+//!  "warnings":["camera 7 did not deliver frames"]}
+//! ```
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+use time::{OffsetDateTime, UtcOffset};
+
+use super::error::{PublishError, Result};
+use super::topics::check_id;
+use crate::phenotype::rows::{AnovaByTrait, RowSummary, TraitSummary};
+use crate::phenotype::stats::Anova;
+use crate::store::atomic::write_atomic;
+
+/// The `schema` value of every plot summary this build writes.
+pub const SUMMARY_SCHEMA: &str = "wheat3dgs.plot-summary/1";
+
+/// Event kinds the publisher itself emits on `events`. The daemon's own kinds are free text in
+/// snake case, by convention `camera_lost`, `camera_restored`, `retry`, `fault`,
+/// `scan_started`, `scan_finished`, `scan_failed`, `disk_low`.
+pub mod kinds {
+    /// A `cmd/scan` message did not match its schema (or was retained) and was ignored.
+    pub const COMMAND_REJECTED: &str = "command_rejected";
+    /// A valid `cmd/scan` could not be handed to the daemon (its command queue is full).
+    pub const COMMAND_DROPPED: &str = "command_dropped";
+}
+
+/// Now, in UTC, to the millisecond (what every payload time uses).
+pub fn now_utc() -> OffsetDateTime {
+    let now = OffsetDateTime::now_utc();
+    let ms = now.millisecond();
+    now.replace_millisecond(ms).unwrap_or(now)
+}
+
+fn finite(v: Option<f64>) -> Option<f64> {
+    v.filter(|x| x.is_finite())
+}
+
+/// mean, sd and median of one trait in one row (`null` where not computable).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TraitStats {
+    pub mean: Option<f64>,
+    pub sd: Option<f64>,
+    pub median: Option<f64>,
+}
+
+impl From<&TraitSummary> for TraitStats {
+    fn from(s: &TraitSummary) -> Self {
+        Self { mean: finite(s.mean), sd: finite(s.sd), median: finite(s.median) }
+    }
+}
+
+/// One row (= genotype) of the summary.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RowTraits {
+    pub row: u32,
+    pub genotype: String,
+    /// Heads of the row with at least one measured trait.
+    pub n_heads: usize,
+    pub length_cm: TraitStats,
+    pub width_cm: TraitStats,
+    pub volume_cm3: TraitStats,
+}
+
+impl From<&RowSummary> for RowTraits {
+    fn from(r: &RowSummary) -> Self {
+        Self {
+            row: r.row,
+            genotype: r.genotype.clone(),
+            n_heads: r.n,
+            length_cm: (&r.length_cm).into(),
+            width_cm: (&r.width_cm).into(),
+            volume_cm3: (&r.volume_cm3).into(),
+        }
+    }
+}
+
+/// One-way ANOVA of one trait across rows.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AnovaStats {
+    /// F statistic; `null` when infinite.
+    #[serde(rename = "F")]
+    pub f: Option<f64>,
+    /// Upper-tail p-value of F.
+    pub p: f64,
+}
+
+impl AnovaStats {
+    fn of(a: Option<&Anova>) -> Option<AnovaStats> {
+        let a = a?;
+        if !a.p.is_finite() || a.f.is_nan() {
+            return None;
+        }
+        Some(AnovaStats { f: finite(Some(a.f)), p: a.p })
+    }
+}
+
+/// ANOVA of each trait; `null` for a trait that cannot be computed.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AnovaTraits {
+    pub length_cm: Option<AnovaStats>,
+    pub width_cm: Option<AnovaStats>,
+    pub volume_cm3: Option<AnovaStats>,
+}
+
+impl From<&AnovaByTrait> for AnovaTraits {
+    fn from(a: &AnovaByTrait) -> Self {
+        Self {
+            length_cm: AnovaStats::of(a.length_cm.as_ref()),
+            width_cm: AnovaStats::of(a.width_cm.as_ref()),
+            volume_cm3: AnovaStats::of(a.volume_cm3.as_ref()),
+        }
+    }
+}
+
+/// Reconstruction and capture quality of the scan.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Quality {
+    /// Novel-view PSNR on held-out views, dB (`null` when there were none).
+    pub psnr: Option<f64>,
+    /// Novel-view SSIM on held-out views (`null` when there were none).
+    pub ssim: Option<f64>,
+    /// Views that went into the reconstruction.
+    pub views_used: u32,
+    /// Camera numbers (1-based) that delivered no frames.
+    pub cameras_missing: Vec<u32>,
+}
+
+/// The `plot/<plot_id>/summary` payload and `summary.json`, schema `wheat3dgs.plot-summary/1`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PlotSummary {
+    /// Always [`SUMMARY_SCHEMA`].
+    pub schema: String,
+    /// Stable id for de-duplication: `<rig_id>:<scan_id>:<plot_id>` (see [`msg_id`]).
+    pub msg_id: String,
+    pub scan_id: String,
+    pub plot_id: String,
+    #[serde(with = "time::serde::rfc3339")]
+    pub captured_at: OffsetDateTime,
+    /// Views in the dataset.
+    pub n_views: u32,
+    /// Measured heads, the sum of the rows' `n_heads`.
+    pub n_heads: usize,
+    pub rows: Vec<RowTraits>,
+    pub anova: AnovaTraits,
+    pub quality: Quality,
+    pub warnings: Vec<String>,
+}
+
+/// The stable message id of a plot summary: the same rig, scan and plot always give the same
+/// id, so a consumer that sees it twice (at-least-once delivery) keeps one.
+pub fn msg_id(rig_id: &str, scan_id: &str, plot_id: &str) -> String {
+    format!("{rig_id}:{scan_id}:{plot_id}")
+}
+
+/// What a plot summary is made of; see [`PlotSummary::new`].
+#[derive(Clone, Debug)]
+pub struct SummaryInput<'a> {
+    pub rig_id: &'a str,
+    pub scan_id: &'a str,
+    pub plot_id: &'a str,
+    /// When the frames were captured (converted to UTC).
+    pub captured_at: OffsetDateTime,
+    pub n_views: u32,
+    /// `phenotype::row_summaries` of the plot.
+    pub rows: &'a [RowSummary],
+    /// `phenotype::anova_by_trait` of the plot.
+    pub anova: &'a AnovaByTrait,
+    pub quality: Quality,
+    pub warnings: Vec<String>,
+}
+
+impl PlotSummary {
+    /// The summary of one scanned plot from its phenotype row summaries and ANOVA.
+    ///
+    /// Errors when an id is not usable in a topic or `msg_id` (see
+    /// [`check_id`](super::topics::check_id)) or a quality figure is not finite.
+    pub fn new(input: SummaryInput<'_>) -> Result<PlotSummary> {
+        check_id("rig id", input.rig_id)?;
+        check_id("scan id", input.scan_id)?;
+        check_id("plot id", input.plot_id)?;
+        for (name, v) in [("psnr", input.quality.psnr), ("ssim", input.quality.ssim)] {
+            if v.is_some_and(|x| !x.is_finite()) {
+                return Err(PublishError::BadPayload {
+                    what: "plot summary",
+                    reason: format!("quality.{name} must be a finite number or null, found {v:?}"),
+                });
+            }
+        }
+        let rows: Vec<RowTraits> = input.rows.iter().map(RowTraits::from).collect();
+        Ok(PlotSummary {
+            schema: SUMMARY_SCHEMA.to_string(),
+            msg_id: msg_id(input.rig_id, input.scan_id, input.plot_id),
+            scan_id: input.scan_id.to_string(),
+            plot_id: input.plot_id.to_string(),
+            captured_at: input.captured_at.to_offset(UtcOffset::UTC),
+            n_views: input.n_views,
+            n_heads: rows.iter().map(|r| r.n_heads).sum(),
+            rows,
+            anova: input.anova.into(),
+            quality: input.quality,
+            warnings: input.warnings,
+        })
+    }
+
+    /// The MQTT payload: compact JSON.
+    pub fn to_json(&self) -> Vec<u8> {
+        // Serializing plain structs of strings and numbers into a Vec cannot fail.
+        serde_json::to_vec(self).expect("summary serializes")
+    }
+
+    /// Parses a payload and checks its schema id.
+    pub fn from_json(bytes: &[u8]) -> Result<PlotSummary> {
+        let bad = |reason: String| PublishError::BadPayload { what: "plot summary", reason };
+        let s: PlotSummary = serde_json::from_slice(bytes).map_err(|e| bad(e.to_string()))?;
+        if s.schema != SUMMARY_SCHEMA {
+            return Err(bad(format!("schema must be {SUMMARY_SCHEMA:?}, found {:?}", s.schema)));
+        }
+        Ok(s)
+    }
+
+    /// Writes `summary.json` (pretty JSON, atomically).
+    pub fn write_json(&self, path: impl AsRef<Path>) -> Result<()> {
+        let mut text = serde_json::to_vec_pretty(self).expect("summary serializes");
+        text.push(b'\n');
+        write_atomic(path, &text)?;
+        Ok(())
+    }
+}
+
+/// Phase of the scan state machine, as published on `state`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Phase {
+    Idle,
+    Moving,
+    Capturing,
+    Processing,
+    Publishing,
+}
+
+/// The retained `state` payload.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StatePayload {
+    pub phase: Phase,
+    /// Plot being scanned or processed.
+    pub plot: Option<String>,
+    /// Rig position of the scan, 1-based (`null` when not at one).
+    pub position: Option<u32>,
+    pub scan_id: Option<String>,
+    /// Progress of the current phase, 0..1.
+    pub progress: f64,
+    /// Next scheduled scan.
+    #[serde(with = "time::serde::rfc3339::option", default)]
+    pub next_scan: Option<OffsetDateTime>,
+    #[serde(with = "time::serde::rfc3339")]
+    pub updated_at: OffsetDateTime,
+}
+
+impl StatePayload {
+    /// A state in `phase` with nothing else known, updated now.
+    pub fn new(phase: Phase) -> StatePayload {
+        StatePayload {
+            phase,
+            plot: None,
+            position: None,
+            scan_id: None,
+            progress: 0.0,
+            next_scan: None,
+            updated_at: now_utc(),
+        }
+    }
+
+    /// Checks the schema's ranges: progress in 0..1.
+    pub fn validate(&self) -> Result<()> {
+        if !(0.0..=1.0).contains(&self.progress) {
+            return Err(PublishError::BadPayload {
+                what: "state",
+                reason: format!("progress must be in 0..1, found {}", self.progress),
+            });
+        }
+        Ok(())
+    }
+
+    /// JSON payload.
+    pub fn to_json(&self) -> Vec<u8> {
+        serde_json::to_vec(self).expect("state serializes")
+    }
+}
+
+/// How a scan ended.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ScanOutcome {
+    Ok,
+    /// Finished with missing cameras or views.
+    Partial,
+    Failed,
+}
+
+/// The last finished scan, in `stats`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LastScan {
+    pub scan_id: String,
+    pub plot_id: Option<String>,
+    pub outcome: ScanOutcome,
+    #[serde(with = "time::serde::rfc3339")]
+    pub finished_at: OffsetDateTime,
+}
+
+/// The `stats` payload, published every `stats_interval` (60 s) while connected.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StatsPayload {
+    pub cameras_online: u32,
+    pub cameras_total: u32,
+    /// Scans waiting to be captured or processed.
+    pub queue_len: usize,
+    /// Summaries in the outbox not yet acknowledged by the broker; the publisher fills it in.
+    pub outbox_len: usize,
+    /// Free space of the storage root, GiB.
+    pub disk_free_gb: f64,
+    pub last_scan: Option<LastScan>,
+    /// When the daemon took these figures.
+    #[serde(with = "time::serde::rfc3339")]
+    pub at: OffsetDateTime,
+}
+
+impl StatsPayload {
+    /// JSON payload.
+    pub fn to_json(&self) -> Vec<u8> {
+        serde_json::to_vec(self).expect("stats serializes")
+    }
+}
+
+/// Severity of an event.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Severity {
+    Info,
+    Warning,
+    Error,
+}
+
+/// The `events` payload.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EventPayload {
+    /// What happened, snake case (see [`kinds`]).
+    pub kind: String,
+    pub severity: Severity,
+    pub message: String,
+    #[serde(with = "time::serde::rfc3339")]
+    pub at: OffsetDateTime,
+}
+
+impl EventPayload {
+    /// An event happening now.
+    pub fn new(kind: impl Into<String>, severity: Severity, message: impl Into<String>) -> EventPayload {
+        EventPayload { kind: kind.into(), severity, message: message.into(), at: now_utc() }
+    }
+
+    /// JSON payload.
+    pub fn to_json(&self) -> Vec<u8> {
+        serde_json::to_vec(self).expect("event serializes")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::phenotype::rows::{anova_by_trait, row_summaries};
+    use crate::store::heads::HeadRecord;
+    use serde_json::{json, Value};
+    use time::macros::datetime;
+
+    fn head(id: u32, row: u32, l: f64) -> HeadRecord {
+        HeadRecord {
+            id,
+            row,
+            genotype: format!("G{row}"),
+            centre: [0.0, 0.0, 0.0],
+            length_cm: Some(l),
+            width_cm: Some(1.0),
+            volume_cm3: if row == 1 { Some(l / 2.0) } else { None },
+            curvature: None,
+            inclination_deg: None,
+            n_points: 10,
+            n_views: 3,
+        }
+    }
+
+    pub(crate) fn sample_summary() -> PlotSummary {
+        // Length groups of the textbook ANOVA (F = 8, df 2 and 12); width constant (no
+        // ANOVA); volume in row 1 only (one group: no ANOVA).
+        let mut heads = Vec::new();
+        for (row, vals) in [
+            (1u32, [1.0, 2.0, 3.0, 4.0, 5.0]),
+            (2, [3.0, 4.0, 5.0, 6.0, 7.0]),
+            (3, [5.0, 6.0, 7.0, 8.0, 9.0]),
+        ] {
+            for v in vals {
+                heads.push(head(heads.len() as u32 + 1, row, v));
+            }
+        }
+        let rows = row_summaries(&heads, None);
+        let anova = anova_by_trait(&heads);
+        PlotSummary::new(SummaryInput {
+            rig_id: "fip-1",
+            scan_id: "20260612T0100Z",
+            plot_id: "plot_07",
+            captured_at: datetime!(2026-06-12 03:00:00.25 +02:00),
+            n_views: 36,
+            rows: &rows,
+            anova: &anova,
+            quality: Quality { psnr: Some(27.5), ssim: Some(0.81), views_used: 34, cameras_missing: vec![7] },
+            warnings: vec!["camera 7 did not deliver frames".into()],
+        })
+        .unwrap()
+    }
+
+    #[test]
+    fn summary_has_exactly_the_contract_schema() {
+        let s = sample_summary();
+        let v: Value = serde_json::from_slice(&s.to_json()).unwrap();
+        let keys: Vec<&str> = v.as_object().unwrap().keys().map(String::as_str).collect();
+        let mut want = vec![
+            "schema",
+            "msg_id",
+            "scan_id",
+            "plot_id",
+            "captured_at",
+            "n_views",
+            "n_heads",
+            "rows",
+            "anova",
+            "quality",
+            "warnings",
+        ];
+        want.sort();
+        let mut keys = keys;
+        keys.sort();
+        assert_eq!(keys, want);
+        assert_eq!(v["schema"], "wheat3dgs.plot-summary/1");
+        assert_eq!(v["msg_id"], "fip-1:20260612T0100Z:plot_07");
+        assert_eq!(v["captured_at"], "2026-06-12T01:00:00.25Z", "converted to UTC");
+        assert_eq!((v["n_views"].as_u64(), v["n_heads"].as_u64()), (Some(36), Some(15)));
+        assert_eq!(
+            v["rows"][0],
+            json!({"row": 1, "genotype": "G1", "n_heads": 5,
+                   "length_cm": {"mean": 3.0, "sd": 2.5f64.sqrt(), "median": 3.0},
+                   "width_cm": {"mean": 1.0, "sd": 0.0, "median": 1.0},
+                   "volume_cm3": {"mean": 1.5, "sd": 0.625f64.sqrt(), "median": 1.5}})
+        );
+        assert_eq!(v["rows"][1]["volume_cm3"], json!({"mean": null, "sd": null, "median": null}));
+        assert_eq!(v["rows"].as_array().unwrap().len(), 3);
+        let f = v["anova"]["length_cm"]["F"].as_f64().unwrap();
+        assert!((f - 8.0).abs() < 1e-12, "F = {f}");
+        let p = v["anova"]["length_cm"]["p"].as_f64().unwrap();
+        assert!(p > 0.0 && p < 0.01, "p = {p}");
+        assert_eq!(v["anova"]["width_cm"], Value::Null);
+        assert_eq!(v["anova"]["volume_cm3"], Value::Null);
+        assert_eq!(
+            v["quality"],
+            json!({"psnr": 27.5, "ssim": 0.81, "views_used": 34, "cameras_missing": [7]})
+        );
+        assert_eq!(v["warnings"], json!(["camera 7 did not deliver frames"]));
+    }
+
+    #[test]
+    fn summary_round_trips_and_checks_schema() {
+        let s = sample_summary();
+        assert_eq!(PlotSummary::from_json(&s.to_json()).unwrap(), s);
+        let mut other: Value = serde_json::from_slice(&s.to_json()).unwrap();
+        other["schema"] = json!("wheat3dgs.plot-summary/2");
+        let e = PlotSummary::from_json(other.to_string().as_bytes()).unwrap_err().to_string();
+        assert!(e.contains("schema must be \"wheat3dgs.plot-summary/1\""), "{e}");
+        let e = PlotSummary::from_json(b"{").unwrap_err().to_string();
+        assert!(e.starts_with("invalid plot summary payload"), "{e}");
+    }
+
+    #[test]
+    fn msg_id_is_stable_and_ids_are_checked() {
+        assert_eq!(sample_summary().msg_id, sample_summary().msg_id);
+        assert_eq!(msg_id("r", "s", "p"), "r:s:p");
+        let rows = [];
+        let anova = AnovaByTrait::default();
+        let input = |plot_id| SummaryInput {
+            rig_id: "r",
+            scan_id: "s",
+            plot_id,
+            captured_at: datetime!(2026-01-01 0:00 UTC),
+            n_views: 0,
+            rows: &rows,
+            anova: &anova,
+            quality: Quality::default(),
+            warnings: vec![],
+        };
+        let e = PlotSummary::new(input("a/b")).unwrap_err().to_string();
+        assert!(e.starts_with("invalid plot id \"a/b\""), "{e}");
+        let empty = PlotSummary::new(input("p")).unwrap();
+        assert_eq!((empty.n_heads, empty.rows.len()), (0, 0));
+        let mut bad = input("p");
+        bad.quality.psnr = Some(f64::NAN);
+        assert!(PlotSummary::new(bad).unwrap_err().to_string().contains("quality.psnr"));
+    }
+
+    /// Guards the outbox size policy's figures (module doc of `outbox`).
+    #[test]
+    fn summary_payload_size() {
+        let three = sample_summary().to_json().len();
+        let heads: Vec<HeadRecord> = (0..200)
+            .map(|i| head(i + 1, 1 + i % 20, 5.0 + f64::from(i % 7) * 0.37 + f64::from(i) * 1e-3))
+            .collect();
+        let rows = row_summaries(&heads, None);
+        let anova = anova_by_trait(&heads);
+        let mut input = SummaryInput {
+            rig_id: "fip-1",
+            scan_id: "20260612T0100Z",
+            plot_id: "plot_07",
+            captured_at: datetime!(2026-06-12 01:00 UTC),
+            n_views: 36,
+            rows: &rows,
+            anova: &anova,
+            quality: Quality { psnr: Some(27.5), ssim: Some(0.81), views_used: 36, cameras_missing: vec![] },
+            warnings: vec![],
+        };
+        input.warnings = vec!["a warning of about this length, for scale".into(); 3];
+        let twenty = PlotSummary::new(input).unwrap().to_json().len();
+        eprintln!("summary JSON: 3 rows {three} bytes, 20 rows {twenty} bytes");
+        assert!(three < 1500, "{three}");
+        assert!(twenty < 10_000, "{twenty}");
+    }
+
+    #[test]
+    fn infinite_f_is_null_with_p() {
+        let a = Anova { f: f64::INFINITY, p: 0.0, df_between: 1, df_within: 2 };
+        let t = AnovaTraits::from(&AnovaByTrait { length_cm: Some(a), width_cm: None, volume_cm3: None });
+        assert_eq!(serde_json::to_value(t).unwrap()["length_cm"], json!({"F": null, "p": 0.0}));
+    }
+
+    #[test]
+    fn summary_json_file_is_written_atomically_and_parses() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("summary.json");
+        let s = sample_summary();
+        s.write_json(&p).unwrap();
+        assert_eq!(PlotSummary::from_json(&std::fs::read(&p).unwrap()).unwrap(), s);
+    }
+
+    #[test]
+    fn state_stats_event_payloads() {
+        let mut st = StatePayload::new(Phase::Capturing);
+        st.plot = Some("plot_07".into());
+        st.position = Some(2);
+        st.progress = 0.5;
+        st.updated_at = datetime!(2026-06-12 01:02:03 UTC);
+        st.next_scan = Some(datetime!(2026-06-13 01:00 UTC));
+        let v: Value = serde_json::from_slice(&st.to_json()).unwrap();
+        assert_eq!(
+            v,
+            json!({"phase": "capturing", "plot": "plot_07", "position": 2, "scan_id": null, "progress": 0.5,
+                   "next_scan": "2026-06-13T01:00:00Z", "updated_at": "2026-06-12T01:02:03Z"})
+        );
+        assert!(st.validate().is_ok());
+        for p in [-0.1, 1.5, f64::NAN] {
+            st.progress = p;
+            assert!(st.validate().unwrap_err().to_string().contains("progress must be in 0..1"), "{p}");
+        }
+
+        let stats = StatsPayload {
+            cameras_online: 11,
+            cameras_total: 12,
+            queue_len: 2,
+            outbox_len: 0,
+            disk_free_gb: 120.5,
+            last_scan: Some(LastScan {
+                scan_id: "s1".into(),
+                plot_id: Some("p1".into()),
+                outcome: ScanOutcome::Partial,
+                finished_at: datetime!(2026-06-12 02:00 UTC),
+            }),
+            at: datetime!(2026-06-12 02:01 UTC),
+        };
+        let v: Value = serde_json::from_slice(&stats.to_json()).unwrap();
+        assert_eq!(v["last_scan"]["outcome"], "partial");
+        assert_eq!(v["at"], "2026-06-12T02:01:00Z");
+        assert_eq!(serde_json::from_value::<StatsPayload>(v).unwrap(), stats);
+
+        let e = EventPayload::new(kinds::COMMAND_REJECTED, Severity::Warning, "bad");
+        let v: Value = serde_json::from_slice(&e.to_json()).unwrap();
+        assert_eq!((v["kind"].as_str(), v["severity"].as_str()), (Some("command_rejected"), Some("warning")));
+        let at = v["at"].as_str().unwrap();
+        assert!(at.ends_with('Z'), "{at}");
+        assert_eq!(e.at.nanosecond() % 1_000_000, 0, "millisecond precision");
+    }
+}

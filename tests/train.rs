@@ -1,0 +1,191 @@
+//! `wheatd train` and the trainer on the simulator's `tiny` preset (36 views of 160x121, 5 400
+//! sparse points): the loss falls and held-out views reach a stated PSNR, the Gaussian budget
+//! holds, two runs give byte-identical PLY files, and the CLI writes its three outputs with
+//! one-line errors for bad input.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+use wheat3dgs::sim::Preset;
+use wheat3dgs::splat::loss::psnr;
+use wheat3dgs::splat::train::{images::to_f32, initial_gaussians, Backend, CpuBackend, TrainConfig, Trainer};
+use wheat3dgs::store::dataset::Dataset;
+
+/// The tiny dataset (seed 1), generated once per test run into cargo's temp folder for
+/// integration tests (rewritten each run; the simulator is byte-deterministic).
+fn tiny() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let p = Path::new(env!("CARGO_TARGET_TMPDIR")).join("train-tiny-seed1");
+        wheat3dgs::sim::write_dataset(Preset::Tiny, 1, &p).unwrap();
+        p
+    })
+}
+
+fn trainer(cfg: &TrainConfig) -> Trainer<CpuBackend> {
+    let ds = Dataset::open(tiny()).unwrap();
+    let init = initial_gaussians(&ds, cfg).unwrap();
+    Trainer::new(ds, cfg.clone(), CpuBackend::new(init.gaussians, cfg.adam).unwrap()).unwrap()
+}
+
+#[test]
+fn training_on_tiny_lowers_the_loss_and_reaches_the_stated_held_out_psnr() {
+    // 300 steps (2 densification rounds). Measured on this dataset (seed 1): held-out PSNR
+    // 27.49 dB, SSIM 0.71, loss 0.231 (first epoch) -> 0.082 (last); a constant image of each
+    // view's mean colour scores 23.70 dB. Asserted: PSNR >= 25 dB and >= 2 dB above the
+    // constant image, and the last epoch's loss below 60 % of the first's.
+    let cfg = TrainConfig { seed: 1, ..TrainConfig::for_steps(300) };
+    let mut t = trainer(&cfg);
+    let mut losses = vec![];
+    t.run(|s| losses.push(s.loss)).unwrap();
+    let first = losses[..30].iter().sum::<f32>() / 30.0;
+    let last = t.recent_loss();
+    assert!(last < 0.6 * first, "loss {first} -> {last}");
+    let evals = t.evaluate().unwrap();
+    assert_eq!(evals.len(), 6);
+    let mean_psnr = evals.iter().map(|(q, _)| q.psnr).sum::<f32>() / 6.0;
+    let ds = t.dataset().clone();
+    let mut constant = 0.0;
+    for (q, _) in &evals {
+        let img = to_f32(&ds.load_image(&q.view).unwrap());
+        let n = (img.len() / 3) as f32;
+        let mean: Vec<f32> = (0..3).map(|c| img.iter().skip(c).step_by(3).sum::<f32>() / n).collect();
+        let flat: Vec<f32> = (0..img.len()).map(|i| mean[i % 3]).collect();
+        constant += psnr(&flat, &img, 160, 121).unwrap() / 6.0;
+    }
+    eprintln!(
+        "held-out PSNR {mean_psnr:.2} dB (constant colour {constant:.2} dB), loss {first:.4} -> {last:.4}"
+    );
+    assert!(mean_psnr >= 25.0 && mean_psnr >= constant + 2.0, "PSNR {mean_psnr} (constant {constant})");
+}
+
+#[test]
+fn the_gaussian_budget_is_never_exceeded() {
+    // 5 400 initial points, cap 6 000: the densification round at step 100 wants thousands more.
+    let cfg = TrainConfig { seed: 2, max_gaussians: Some(6_000), ..TrainConfig::for_steps(150) };
+    let mut t = trainer(&cfg);
+    let mut max_n = 0;
+    t.run(|s| {
+        assert!(s.gaussians <= 6_000, "step {}: {} Gaussians", s.step, s.gaussians);
+        max_n = max_n.max(s.gaussians);
+    })
+    .unwrap();
+    assert!(t.densify_totals().over_budget > 0, "the budget never bound: {:?}", t.densify_totals());
+    assert!(max_n > 5_400, "densification added nothing");
+    // A cap below the sparse point count subsamples the initial points.
+    let cfg = TrainConfig { max_gaussians: Some(1_000), ..TrainConfig::for_steps(10) };
+    assert_eq!(trainer(&cfg).backend().len(), 1_000);
+}
+
+#[test]
+fn two_runs_give_byte_identical_ply_files_whatever_the_thread_count() {
+    // 150 steps: one densification round at step 100 (splits draw random samples) and opacity
+    // resets (densification ends at step 110, resets every 30 steps); once on one thread, once
+    // on three.
+    let dir = tempfile::tempdir().unwrap();
+    let mut plys = vec![];
+    for threads in ["1", "3"] {
+        let out = dir.path().join(threads);
+        let o = Command::new(env!("CARGO_BIN_EXE_wheatd"))
+            .args(["train", tiny().to_str().unwrap(), "--steps", "150", "--seed", "3", "--out"])
+            .arg(&out)
+            .env("RAYON_NUM_THREADS", threads)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let m: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
+        assert_eq!(m["densify"]["rounds"], 1);
+        plys.push(std::fs::read(out.join("gaussians.ply")).unwrap());
+    }
+    assert!(plys[0] == plys[1], "the two PLY files differ");
+}
+
+fn wheatd(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_wheatd")).args(args).output().unwrap()
+}
+
+#[test]
+fn cli_writes_the_ply_the_metrics_and_the_held_out_renders() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("result");
+    let o = wheatd(&[
+        "train",
+        tiny().to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--steps",
+        "20",
+        "--seed",
+        "5",
+        "--backend",
+        "cpu",
+        "--max-gaussians",
+        "3000",
+    ]);
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        stdout.contains("20 steps (cpu backend, seed 5)") && stdout.contains("3000 Gaussians"),
+        "{stdout}"
+    );
+    let ply = wheat3dgs::splat::ply::load_ply(out.join("gaussians.ply")).unwrap();
+    assert_eq!(ply.gaussians.len(), 3000);
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(m["steps"], 20);
+    assert_eq!(m["backend"], "cpu");
+    assert_eq!(m["seed"], 5);
+    assert_eq!(m["gaussians"], 3000);
+    assert_eq!(m["held_out"].as_array().unwrap().len(), 6);
+    // 20 steps compress the opacity reset to every 4 steps: the renders are dark, only finite.
+    assert!(m["psnr"].as_f64().unwrap() > 0.0 && m["ssim"].as_f64().is_some());
+    assert!(m["peak_rss_bytes"].as_u64().unwrap() > 0 && m["final_loss"].as_f64().is_some());
+    for p in 1..=3 {
+        for c in [11, 12] {
+            let img = image::open(out.join(format!("renders/p{p}_c{c}.png"))).unwrap();
+            assert_eq!((img.width(), img.height()), (160, 121));
+        }
+    }
+    // The progress bar is hidden when stderr is not a terminal.
+    assert!(!String::from_utf8_lossy(&o.stderr).contains("steps/s"));
+}
+
+#[test]
+fn cli_errors_are_one_line_with_usage_errors_exiting_2() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("o");
+    let out = out.to_str().unwrap();
+    let missing = dir.path().join("nope");
+    let empty = dir.path().join("empty");
+    std::fs::create_dir(&empty).unwrap();
+    let t = tiny().to_str().unwrap();
+    let cases: Vec<(Vec<&str>, i32, String)> = vec![
+        (vec!["train", missing.to_str().unwrap(), "--out", out], 1, "dataset folder does not exist".into()),
+        (
+            vec!["train", empty.to_str().unwrap(), "--out", out],
+            1,
+            "missing: a dataset needs a COLMAP model in sparse/0".into(),
+        ),
+        (
+            vec!["train", t, "--out", out, "--backend", "vulkan"],
+            2,
+            "unknown backend \"vulkan\": expected one of: cpu".into(),
+        ),
+        (vec!["train", t, "--out", out, "--steps", "0"], 2, "steps: expected at least 1, found 0".into()),
+        (
+            vec!["train", t, "--out", out, "--max-gaussians", "0"],
+            2,
+            "max_gaussians: expected at least 1".into(),
+        ),
+    ];
+    for (args, code, want) in cases {
+        let o = wheatd(&args);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(code), "{args:?}: {err}");
+        assert!(err.contains(&want), "{args:?}: {err}");
+        assert_eq!(err.trim_end().lines().count(), 1, "{args:?}: {err}");
+    }
+    assert!(!Path::new(out).exists());
+}
