@@ -5,10 +5,8 @@
 
 pub mod config;
 pub mod geometry;
-pub mod perceive;
 pub mod phenotype;
 pub mod publish;
-pub mod segment3d;
 pub mod sim;
 pub mod splat;
 pub mod store;

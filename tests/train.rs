@@ -148,8 +148,12 @@ fn cli_writes_the_ply_the_metrics_and_the_held_out_renders() {
             assert_eq!((img.width(), img.height()), (160, 121));
         }
     }
-    // The progress bar is hidden when stderr is not a terminal.
-    assert!(!String::from_utf8_lossy(&o.stderr).contains("steps/s"));
+    // Stderr is not a terminal: no bar, but a log line at every tenth of the run.
+    let err = String::from_utf8_lossy(&o.stderr);
+    let lines: Vec<&str> = err.lines().filter(|l| l.contains("steps/s")).collect();
+    assert_eq!(lines.len(), 10, "{err}");
+    assert!(lines[9].contains("step 20/20: loss ") && lines[9].contains("3000 Gaussians"), "{err}");
+    assert!(!err.contains("[="), "{err}");
 }
 
 #[test]

@@ -5,10 +5,13 @@
 //! printed note. Scenes are small (at most a few thousand Gaussians, images up to 96x80) because
 //! lavapipe shares the machine's two cores.
 //!
-//! Tolerances (each test states its own): projection 1e-4 relative + 1e-3 px (means, extents)
-//! or 1e-4 absolute (colours, opacities, conics relative); culling, tile counts, keys, the sort,
-//! tile ranges and `n_contrib` exact; rasterized image and final T 1e-4 absolute; gradients
-//! relative to the largest magnitude of each buffer (summation order differs on the GPU).
+//! Tolerances (each test states its own): projection means and extents 1e-4 relative + 1e-3 px,
+//! colours 1e-4, conics 1e-3 relative, culling identical, radii within 1 px (a `ceil`);
+//! tile counts, offsets, keys, the sort (keys and values, i.e. stability), tile ranges and
+//! `n_contrib` exact; rasterized image and final T 1e-4 absolute; raster-backward gradients
+//! 1e-3 relative + 1e-4 of each buffer's largest magnitude (the GPU sums pixels in another
+//! order), projection-backward 1e-3 relative + 1e-5 of the largest; loss scalars 1e-5,
+//! loss gradient 1e-3 relative + 1e-4 of the largest; Adam 1e-5 relative.
 
 use std::sync::OnceLock;
 
@@ -784,7 +787,10 @@ fn bench_training_step_320x240() {
         if std::env::var("WHEAT_BENCH_GPU_ONLY").as_deref() == Ok("1") {
             let stages: Vec<String> =
                 stats.last().unwrap().timings.marks.iter().map(|(l, ms)| format!("{l} {ms:.1}")).collect();
-            eprintln!("N={n}: GPU forward+backward {gpu_fb:.1} ms, train step {gpu_step:.1} ms | {}", stages.join(", "));
+            eprintln!(
+                "N={n}: GPU forward+backward {gpu_fb:.1} ms, train step {gpu_step:.1} ms | {}",
+                stages.join(", ")
+            );
             continue;
         }
         let cpu_fb = time_ms(2, || {

@@ -35,9 +35,12 @@ pub fn convex_hull_volume(points: &[[f64; 3]]) -> Result<f64, HullError> {
     if points.iter().flatten().any(|v| !v.is_finite()) {
         return Err(HullError::Flat("non-finite coordinate".into()));
     }
-    let centred: Vec<Vec3A> =
-        points.iter().map(|p| Vec3A::new((p[0] - c[0]) as f32, (p[1] - c[1]) as f32, (p[2] - c[2]) as f32)).collect();
-    let mesh = ConvexTriangleMesh::try_from_points(&centred, None).map_err(|e| HullError::Flat(e.to_string()))?;
+    let centred: Vec<Vec3A> = points
+        .iter()
+        .map(|p| Vec3A::new((p[0] - c[0]) as f32, (p[1] - c[1]) as f32, (p[2] - c[2]) as f32))
+        .collect();
+    let mesh =
+        ConvexTriangleMesh::try_from_points(&centred, None).map_err(|e| HullError::Flat(e.to_string()))?;
     let (vs, tris) = (mesh.vertices(), mesh.indices());
     if tris.len() < 4 {
         return Err(HullError::Flat(format!("the points span no volume ({} hull triangles)", tris.len())));

@@ -490,11 +490,11 @@ impl Worker {
             Request::Shutdown(reply) => {
                 let deadline = Instant::now() + self.opts.shutdown_timeout;
                 self.shutdown = Some(ShutdownState { reply, deadline });
-                if !self.connected
-                    || !self.publish(Tag::Stopped, &self.topics.status(), true, Status::Stopped.as_str())
-                {
+                if !self.connected {
                     // Nothing to announce to: end now; the broker keeps the will `offline`.
                     self.finish_shutdown(true);
+                } else if !self.publish(Tag::Stopped, &self.topics.status(), true, Status::Stopped.as_str()) {
+                    self.finish_shutdown(false);
                 }
             }
         }

@@ -41,8 +41,8 @@ mod shade;
 use std::fmt;
 use std::str::FromStr;
 
-pub use frames::SimFrameSource;
 pub use dataset::{write_dataset, GenotypeInfo, SimInfo, SimSummary, SimTimings, ViewInfo};
+pub use frames::SimFrameSource;
 pub use render::{render, render_masks, HeadVisibility, Render, RenderOptions, Renderer};
 pub use scene::{HeadTruth, Scene};
 

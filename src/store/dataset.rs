@@ -418,7 +418,9 @@ mod tests {
     }
 
     fn labels(shift: u32) -> Vec<u32> {
-        (0..W * H).map(|i| if (i % W + shift).is_multiple_of(3) && i / W > 1 { 1 + (i % W) / 4 } else { 0 }).collect()
+        (0..W * H)
+            .map(|i| if (i % W + shift).is_multiple_of(3) && i / W > 1 { 1 + (i % W) / 4 } else { 0 })
+            .collect()
     }
 
     fn plot() -> PlotInfo {

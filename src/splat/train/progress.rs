@@ -1,5 +1,6 @@
 //! Terminal progress of a training run (`indicatif`): step, loss, steps/s, Gaussian count and
-//! process memory. Drawn on stderr, and only when stderr is a terminal (hidden otherwise).
+//! process memory. Drawn on stderr, and only when stderr is a terminal; otherwise (a service's
+//! log, a pipe) the same figures go to the log (`tracing`, info) at every tenth of the run.
 
 use std::time::Instant;
 
@@ -12,6 +13,7 @@ use super::StepInfo;
 #[derive(Debug)]
 pub struct TrainProgress {
     bar: ProgressBar,
+    steps: u64,
     start: Instant,
     first_step: u64,
     rss: Option<u64>,
@@ -28,7 +30,7 @@ impl TrainProgress {
             .unwrap_or_else(|_| ProgressStyle::default_bar())
             .progress_chars("=> ");
         bar.set_style(style);
-        Self { bar, start: Instant::now(), first_step: 0, rss: rss_bytes() }
+        Self { bar, steps, start: Instant::now(), first_step: 0, rss: rss_bytes() }
     }
 
     /// Whether the bar is drawn at all.
@@ -47,14 +49,21 @@ impl TrainProgress {
         }
         let dt = self.start.elapsed().as_secs_f64();
         let rate = if dt > 0.0 { (info.step - self.first_step) as f64 / dt } else { 0.0 };
-        self.bar.set_position(info.step);
-        self.bar.set_message(format!(
+        let msg = format!(
             "loss {:.4} | {:.2} steps/s | {} Gaussians | {}",
             info.loss,
             rate,
             info.gaussians,
             self.rss.map_or_else(|| "memory ?".to_string(), human_bytes)
-        ));
+        );
+        if self.bar.is_hidden() {
+            if info.step.is_multiple_of((self.steps / 10).max(1)) || info.step == self.steps {
+                tracing::info!("step {}/{}: {msg}", info.step, self.steps);
+            }
+        } else {
+            self.bar.set_position(info.step);
+            self.bar.set_message(msg);
+        }
     }
 
     /// Removes the bar.

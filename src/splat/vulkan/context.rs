@@ -194,7 +194,11 @@ impl InstanceHandle {
             .api_version(vk::API_VERSION_1_2);
         let info = vk::InstanceCreateInfo::default().application_info(&app);
         // SAFETY: `info` and `app` are valid for the call; no allocation callbacks.
-        let instance = unsafe { entry.create_instance(&info, None) }.map_err(vk_err("vkCreateInstance"))?;
+        let instance = unsafe { entry.create_instance(&info, None) }.map_err(|e| match e {
+            // The loader's answer when no driver (ICD) is installed.
+            vk::Result::ERROR_INCOMPATIBLE_DRIVER => VulkanError::NoDevice,
+            e => VulkanError::Vk { call: "vkCreateInstance", result: e },
+        })?;
         Ok(Self { _entry: entry, instance })
     }
 
