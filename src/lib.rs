@@ -5,6 +5,7 @@
 
 pub mod config;
 pub mod geometry;
+pub mod perceive;
 pub mod phenotype;
 pub mod publish;
 pub mod sim;

@@ -85,6 +85,46 @@ enum Command {
         #[arg(long, default_value_t = 1024)]
         image_cache_mb: u64,
     },
+    /// 2D wheat head detection and segmentation of every view: writes DATASET/masks/<view>.json
+    /// (COCO RLE, bbox, score) and DATASET/masks/overlay/<view>.png; scores against gt/masks when
+    /// the dataset has them (simulator).
+    Detect {
+        /// The dataset folder (images/, sparse/0).
+        dataset: PathBuf,
+        /// Detector: classical (no model files) or yolov5-onnx (needs --model).
+        #[arg(long)]
+        detector: Option<String>,
+        /// YOLOv5 ONNX export (input `images` 1x3xSxS, output 1xNx(5+classes)).
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// Segmenter: classical or sam-onnx (needs --encoder and --decoder).
+        #[arg(long)]
+        segmenter: Option<String>,
+        /// SAM image encoder ONNX (1x3x1024x1024 -> 1x256x64x64).
+        #[arg(long)]
+        encoder: Option<PathBuf>,
+        /// SAM decoder ONNX in the official export layout (also MobileSAM's).
+        #[arg(long)]
+        decoder: Option<PathBuf>,
+        /// TOML file with a [perceive] table (thresholds, tiling, runtime); flags override it.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// libonnxruntime.so to load (default: ORT_DYLIB_PATH, then the system library path).
+        #[arg(long)]
+        ort_lib: Option<PathBuf>,
+        /// ONNX Runtime execution providers in order, comma-separated: cpu, cuda, tensorrt.
+        #[arg(long, value_delimiter = ',')]
+        ep: Vec<String>,
+        /// Flip test-time augmentation of the YOLOv5 detector (4 passes per tile).
+        #[arg(long)]
+        tta: bool,
+        /// Do not write overlay PNGs.
+        #[arg(long)]
+        no_overlay: bool,
+        /// Print the report as JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// Validate a config file; every error names its key path (exit 2 on errors).
     CheckConfig {
         /// The TOML config file.
@@ -145,6 +185,23 @@ fn main() -> ExitCode {
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::CheckConfig { file } => check_config(&file),
+        Command::Detect {
+            dataset,
+            detector,
+            model,
+            segmenter,
+            encoder,
+            decoder,
+            config,
+            ort_lib,
+            ep,
+            tta,
+            no_overlay,
+            json,
+        } => detect(
+            &dataset, detector, model, segmenter, encoder, decoder, config, ort_lib, ep, tta, no_overlay,
+            json,
+        ),
         Command::Simulate { preset, out, seed } => simulate(&preset, &out, seed),
         Command::Train { dataset, out, steps, backend, max_gaussians, seed, image_cache_mb } => {
             train(&dataset, &out, steps, &backend, max_gaussians, seed, image_cache_mb)
@@ -324,6 +381,83 @@ fn train(
         fmt(m.ssim, 3),
         m.peak_rss_bytes.map_or_else(|| "n/a".to_string(), train::memory::human_bytes)
     );
+    Ok(ExitCode::SUCCESS)
+}
+
+fn detect(
+    dataset: &Path,
+    detector: Option<String>,
+    model: Option<PathBuf>,
+    segmenter: Option<String>,
+    encoder: Option<PathBuf>,
+    decoder: Option<PathBuf>,
+    config: Option<PathBuf>,
+    ort_lib: Option<PathBuf>,
+    ep: Vec<String>,
+    tta: bool,
+    no_overlay: bool,
+    json: bool,
+) -> anyhow::Result<ExitCode> {
+    use wheat3dgs::perceive::{detect_dataset, PerceiveConfig, PerceiveError};
+    let mut cfg = match &config {
+        Some(p) => PerceiveConfig::load(p).map_err(|e| usage(e.to_string()))?,
+        None => PerceiveConfig::default(),
+    };
+    if let Some(d) = detector {
+        cfg.detector = d.parse().map_err(usage)?;
+    }
+    if let Some(s) = segmenter {
+        cfg.segmenter = s.parse().map_err(usage)?;
+    }
+    cfg.yolo.model = model.or(cfg.yolo.model);
+    cfg.sam.encoder = encoder.or(cfg.sam.encoder);
+    cfg.sam.decoder = decoder.or(cfg.sam.decoder);
+    cfg.runtime.library = ort_lib.or(cfg.runtime.library);
+    if !ep.is_empty() {
+        cfg.runtime.execution_providers =
+            ep.iter().map(|e| e.parse()).collect::<Result<_, _>>().map_err(usage)?;
+    }
+    cfg.yolo.tta |= tta;
+    cfg.overlay &= !no_overlay;
+    let report = match detect_dataset(dataset, &cfg) {
+        Ok(r) => r,
+        Err(e @ PerceiveError::Config(_)) => return Err(usage(e.to_string())),
+        Err(e) => {
+            return Err(anyhow::Error::new(e).context(format!("detecting heads in {}", dataset.display())))
+        }
+    };
+    if json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+        return Ok(ExitCode::SUCCESS);
+    }
+    let n = report.views.len().max(1) as f64;
+    let (det_s, seg_s): (f64, f64) =
+        report.views.iter().fold((0.0, 0.0), |a, v| (a.0 + v.timings.detect_s, a.1 + v.timings.segment_s));
+    println!(
+        "{}: {} views, {} instances ({} + {}) in {:.2} s ({:.3} s detect + {:.3} s segment per view)",
+        dataset.display(),
+        report.views.len(),
+        report.views.iter().map(|v| v.n_instances).sum::<usize>(),
+        report.detector,
+        report.segmenter,
+        report.total_s,
+        det_s / n,
+        seg_s / n
+    );
+    if let Some(s) = &report.score {
+        println!(
+            "against gt/masks (heads >= {:.0}% visible, mask IoU >= {}): precision {:.3}, recall {:.3}, mean IoU {:.3} (tp {}, fp {}, fn {}, {} on hidden heads)",
+            wheat3dgs::perceive::eval::MIN_VISIBILITY * 100.0,
+            wheat3dgs::perceive::eval::IOU_MATCH,
+            s.precision(),
+            s.recall(),
+            s.mean_iou(),
+            s.tp,
+            s.fp,
+            s.fn_,
+            s.ignored
+        );
+    }
     Ok(ExitCode::SUCCESS)
 }
 

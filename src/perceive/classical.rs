@@ -1,0 +1,770 @@
+//! The model-free `classical` detector and segmenter: colour segmentation of pale, yellow-to-gold
+//! head pixels, region growing, object filtering by contrast and shape, and splitting of touching
+//! heads by a distance-transform watershed.
+//!
+//! Steps of [`ClassicalDetector`]:
+//! 1. **Core pixels**: HSV hue in `[hue_min, hue_max]` degrees, saturation in
+//!    `[sat_min, sat_max]`, value `>= core_value` (sRGB, 0..1): the sunlit, straw-to-gold part of a
+//!    head. Green leaves (hue > 70), reddish soil (hue < 35), grey stones (low saturation) and
+//!    shadows (low value) fail it. 8-connected components of fewer than `core_min_area`
+//!    pixels are dropped as noise.
+//! 2. **Growing**: each core component grows for `grow_steps` one-pixel rings into neighbours
+//!    whose chromaticity `(r, g) / (r + g + b)` is within `grow_chroma_tol` of the component's
+//!    mean and whose value is at least `grow_value_frac` of its mean value — the shaded side of
+//!    the same head, which has the head's chromaticity but is darker.
+//! 3. **Splitting**: a component whose distance transform has several peaks (each at least
+//!    `split_min_peak` pixels from the border and more than `split_min_separation` times the
+//!    smaller peak apart) is cut by a watershed of the distance transform seeded at the peaks:
+//!    two heads touching end to end or side by side become two instances.
+//! 4. **Filtering**: instances keep when their area is in `[min_area, max_area]`, their
+//!    elongation (ratio of the principal axes' standard deviations) is at most
+//!    `max_elongation` (leaf strips are longer), their mean value is at least `min_value`, and
+//!    their contrast (mean value minus the mean value of a 2-pixel ring around them) is at least
+//!    `min_contrast` (heads stand above the soil and leaves around them).
+//!    The score is a logistic function of `[ln area, ln elongation, mean hue, mean saturation,
+//!    mean value, contrast]` (`score_weights`, `score_bias`), whose weights were fitted by
+//!    logistic regression on the candidates of the `small` preset, seeds 0, 1 and 2, against
+//!    the ground truth; instances scoring below `min_score` are dropped. Areas are normalised to
+//!    a `reference_width`-wide frame (the `small` preset's 480 px).
+//!
+//! The detector returns each instance's box and mask; [`ClassicalSegmenter`] uses those masks
+//! and, for boxes from another detector, segments the box with steps 1–2 and keeps the largest
+//! component.
+//!
+//! On real images: the thresholds and weights were chosen on the simulator (`sim` presets: heads in the
+//! palette straw, gold, green-gold, buff, red-brown, still-green over brown soil and green
+//! leaves, daylight). They assume daylight, an exposure where sunlit heads reach a value of
+//! about 0.55, and heads at least a few pixels wide. Green (unripe) heads, heads in deep shadow
+//! and heads the colour of the soil are missed; dry yellow leaf tips and pale stones can be
+//! false positives. Use the `yolov5-onnx` detector for real data; this one is a fallback that
+//! needs no model files and a baseline on the simulator.
+
+use image::RgbImage;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::boxes::BBox;
+use super::{Detection, Detector, LocalMask, PerceiveError, Segmenter};
+
+/// Thresholds of the classical detector (config table `[perceive.classical]`; see the module doc).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ClassicalConfig {
+    pub hue_min: f32,
+    pub hue_max: f32,
+    pub sat_min: f32,
+    pub sat_max: f32,
+    pub core_value: f32,
+    pub core_min_area: usize,
+    pub grow_steps: usize,
+    pub grow_chroma_tol: f32,
+    pub grow_value_frac: f32,
+    pub split_min_peak: f32,
+    pub split_min_separation: f32,
+    /// Areas (`min_area`, `max_area`, the score's area) are in pixels of a frame this wide; a
+    /// frame of width `w` scales them by `(w / reference_width)^2` (same field of view assumed).
+    pub reference_width: u32,
+    pub min_area: usize,
+    pub max_area: usize,
+    pub max_elongation: f32,
+    pub min_value: f32,
+    pub min_contrast: f32,
+    /// Weights of the instance score on `[ln area, ln elongation, mean hue (deg), mean
+    /// saturation, mean value, contrast]`.
+    pub score_weights: [f32; 6],
+    pub score_bias: f32,
+    /// Instances scoring below this are dropped.
+    pub min_score: f32,
+}
+
+impl Default for ClassicalConfig {
+    fn default() -> Self {
+        Self {
+            hue_min: 35.0,
+            hue_max: 70.0,
+            sat_min: 0.12,
+            sat_max: 0.45,
+            core_value: 0.55,
+            core_min_area: 4,
+            grow_steps: 2,
+            grow_chroma_tol: 0.015,
+            grow_value_frac: 0.45,
+            split_min_peak: 2.5,
+            split_min_separation: 3.5,
+            reference_width: 480,
+            min_area: 5,
+            max_area: 4000,
+            max_elongation: 12.0,
+            min_value: 0.5,
+            min_contrast: 0.05,
+            score_weights: [1.266, -0.036, 0.099, -13.521, 5.497, 20.041],
+            score_bias: -11.938,
+            min_score: 0.3,
+        }
+    }
+}
+
+impl ClassicalConfig {
+    /// Checks value ranges; `Err` names the key.
+    pub fn validate(&self) -> Result<(), String> {
+        let ordered = |a: f32, b: f32, ka: &str, kb: &str| {
+            if a.is_finite() && b.is_finite() && a <= b {
+                Ok(())
+            } else {
+                Err(format!("classical.{ka} ({a}) must be <= classical.{kb} ({b})"))
+            }
+        };
+        ordered(self.hue_min, self.hue_max, "hue_min", "hue_max")?;
+        ordered(self.sat_min, self.sat_max, "sat_min", "sat_max")?;
+        if self.reference_width == 0 {
+            return Err("classical.reference_width must be > 0".into());
+        }
+        if self.min_area > self.max_area {
+            return Err(format!(
+                "classical.min_area ({}) must be <= classical.max_area ({})",
+                self.min_area, self.max_area
+            ));
+        }
+        for (k, v) in [
+            ("core_value", self.core_value),
+            ("grow_value_frac", self.grow_value_frac),
+            ("min_value", self.min_value),
+        ] {
+            if !(0.0..=1.0).contains(&v) {
+                return Err(format!("classical.{k} must be in [0, 1], found {v}"));
+            }
+        }
+        if !(0.0..1.0).contains(&self.min_score) {
+            return Err(format!("classical.min_score must be in [0, 1), found {}", self.min_score));
+        }
+        if !(self.min_contrast > 0.0) || !(self.max_elongation >= 1.0) {
+            return Err(format!(
+                "classical.min_contrast must be > 0 and classical.max_elongation >= 1, found {} and {}",
+                self.min_contrast, self.max_elongation
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Per-pixel colour features.
+struct Features {
+    w: usize,
+    h: usize,
+    hue: Vec<f32>,
+    sat: Vec<f32>,
+    val: Vec<f32>,
+    cr: Vec<f32>,
+    cg: Vec<f32>,
+}
+
+impl Features {
+    fn new(img: &RgbImage) -> Self {
+        let (w, h) = (img.width() as usize, img.height() as usize);
+        let px: Vec<[f32; 5]> = img
+            .as_raw()
+            .par_chunks_exact(3)
+            .map(|p| {
+                let (r, g, b) = (f32::from(p[0]) / 255.0, f32::from(p[1]) / 255.0, f32::from(p[2]) / 255.0);
+                let (mx, mn) = (r.max(g).max(b), r.min(g).min(b));
+                let c = mx - mn;
+                let hue = if c <= 0.0 {
+                    0.0
+                } else if mx == r {
+                    60.0 * ((g - b) / c).rem_euclid(6.0)
+                } else if mx == g {
+                    60.0 * ((b - r) / c + 2.0)
+                } else {
+                    60.0 * ((r - g) / c + 4.0)
+                };
+                let sat = if mx > 0.0 { c / mx } else { 0.0 };
+                let sum = (r + g + b).max(1e-3);
+                [hue, sat, mx, r / sum, g / sum]
+            })
+            .collect();
+        Self {
+            w,
+            h,
+            hue: px.iter().map(|p| p[0]).collect(),
+            sat: px.iter().map(|p| p[1]).collect(),
+            val: px.iter().map(|p| p[2]).collect(),
+            cr: px.iter().map(|p| p[3]).collect(),
+            cg: px.iter().map(|p| p[4]).collect(),
+        }
+    }
+
+    fn is_core(&self, i: usize, c: &ClassicalConfig) -> bool {
+        (c.hue_min..=c.hue_max).contains(&self.hue[i])
+            && (c.sat_min..=c.sat_max).contains(&self.sat[i])
+            && self.val[i] >= c.core_value
+    }
+
+    /// 8-neighbours of pixel `i`.
+    fn neighbours(&self, i: usize) -> impl Iterator<Item = usize> + '_ {
+        let (x, y) = ((i % self.w) as i64, (i / self.w) as i64);
+        let (w, h) = (self.w as i64, self.h as i64);
+        (-1i64..=1).flat_map(move |dy| (-1i64..=1).map(move |dx| (dx, dy))).filter_map(move |(dx, dy)| {
+            let (nx, ny) = (x + dx, y + dy);
+            ((dx, dy) != (0, 0) && nx >= 0 && ny >= 0 && nx < w && ny < h).then_some((ny * w + nx) as usize)
+        })
+    }
+}
+
+/// 8-connected components of `mask`, labelled 1.. in raster order of their first pixel; 0 =
+/// background.
+fn components(f: &Features, mask: &[bool]) -> (Vec<u32>, u32) {
+    let mut lab = vec![0u32; mask.len()];
+    let mut n = 0;
+    let mut stack = Vec::new();
+    for s in 0..mask.len() {
+        if !mask[s] || lab[s] != 0 {
+            continue;
+        }
+        n += 1;
+        lab[s] = n;
+        stack.push(s);
+        while let Some(i) = stack.pop() {
+            for j in f.neighbours(i) {
+                if mask[j] && lab[j] == 0 {
+                    lab[j] = n;
+                    stack.push(j);
+                }
+            }
+        }
+    }
+    (lab, n)
+}
+
+/// Grows labelled regions ring by ring into similar pixels (step 2 of the module doc). A pixel
+/// claimed by two regions in the same ring goes to the lower label.
+fn grow(f: &Features, lab: &mut [u32], n: u32, c: &ClassicalConfig, allowed: Option<&[bool]>) {
+    let mut sum = vec![[0f64; 4]; n as usize + 1];
+    for (i, &l) in lab.iter().enumerate() {
+        if l > 0 {
+            let s = &mut sum[l as usize];
+            s[0] += f64::from(f.cr[i]);
+            s[1] += f64::from(f.cg[i]);
+            s[2] += f64::from(f.val[i]);
+            s[3] += 1.0;
+        }
+    }
+    let mean: Vec<[f32; 3]> = sum
+        .iter()
+        .map(|s| {
+            if s[3] > 0.0 {
+                [(s[0] / s[3]) as f32, (s[1] / s[3]) as f32, (s[2] / s[3]) as f32]
+            } else {
+                [0.0; 3]
+            }
+        })
+        .collect();
+    for _ in 0..c.grow_steps {
+        let mut add: Vec<(usize, u32)> = Vec::new();
+        for i in 0..lab.len() {
+            if lab[i] != 0 || allowed.is_some_and(|a| !a[i]) {
+                continue;
+            }
+            let best = f
+                .neighbours(i)
+                .filter_map(|j| (lab[j] != 0).then_some(lab[j]))
+                .filter(|&l| {
+                    let m = mean[l as usize];
+                    (f.cr[i] - m[0]).abs() < c.grow_chroma_tol
+                        && (f.cg[i] - m[1]).abs() < c.grow_chroma_tol
+                        && f.val[i] >= c.grow_value_frac * m[2]
+                })
+                .min();
+            if let Some(l) = best {
+                add.push((i, l));
+            }
+        }
+        if add.is_empty() {
+            break;
+        }
+        for (i, l) in add {
+            lab[i] = l;
+        }
+    }
+}
+
+/// Chamfer (3-4) distance to the region's border, in pixels, over a window.
+fn distance_transform(inside: &[bool], w: usize, h: usize) -> Vec<f32> {
+    const BIG: f32 = 1e9;
+    let mut d: Vec<f32> = inside.iter().map(|&b| if b { BIG } else { 0.0 }).collect();
+    let at = |d: &Vec<f32>, x: i64, y: i64| {
+        if x < 0 || y < 0 || x >= w as i64 || y >= h as i64 {
+            0.0
+        } else {
+            d[y as usize * w + x as usize]
+        }
+    };
+    for y in 0..h as i64 {
+        for x in 0..w as i64 {
+            let i = y as usize * w + x as usize;
+            if d[i] == 0.0 {
+                continue;
+            }
+            let v = (at(&d, x - 1, y) + 1.0)
+                .min(at(&d, x, y - 1) + 1.0)
+                .min(at(&d, x - 1, y - 1) + 1.4)
+                .min(at(&d, x + 1, y - 1) + 1.4);
+            d[i] = d[i].min(v);
+        }
+    }
+    for y in (0..h as i64).rev() {
+        for x in (0..w as i64).rev() {
+            let i = y as usize * w + x as usize;
+            if d[i] == 0.0 {
+                continue;
+            }
+            let v = (at(&d, x + 1, y) + 1.0)
+                .min(at(&d, x, y + 1) + 1.0)
+                .min(at(&d, x + 1, y + 1) + 1.4)
+                .min(at(&d, x - 1, y + 1) + 1.4);
+            d[i] = d[i].min(v);
+        }
+    }
+    d
+}
+
+/// Splits one region (a window mask) by a distance-transform watershed; returns one label per
+/// pixel (0 outside, 1.. per part). One part when there are not two separated peaks.
+pub fn split_region(
+    inside: &[bool],
+    w: usize,
+    h: usize,
+    min_peak: f32,
+    min_separation: f32,
+) -> (Vec<u32>, u32) {
+    let d = distance_transform(inside, w, h);
+    // Local maxima (8-neighbourhood, >=) above min_peak, strongest first.
+    let mut peaks: Vec<(f32, usize)> = Vec::new();
+    for y in 0..h {
+        for x in 0..w {
+            let i = y * w + x;
+            if d[i] < min_peak {
+                continue;
+            }
+            let mut is_max = true;
+            for dy in -1i64..=1 {
+                for dx in -1i64..=1 {
+                    let (nx, ny) = (x as i64 + dx, y as i64 + dy);
+                    if (dx, dy) != (0, 0) && nx >= 0 && ny >= 0 && nx < w as i64 && ny < h as i64 {
+                        is_max &= d[ny as usize * w + nx as usize] <= d[i];
+                    }
+                }
+            }
+            if is_max {
+                peaks.push((d[i], i));
+            }
+        }
+    }
+    peaks.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+    // Keep peaks far enough from every stronger kept peak.
+    let mut seeds: Vec<(f32, usize)> = Vec::new();
+    for (v, i) in peaks {
+        let (x, y) = ((i % w) as f32, (i / w) as f32);
+        let far = seeds.iter().all(|&(sv, s)| {
+            let (sx, sy) = ((s % w) as f32, (s / w) as f32);
+            ((x - sx).powi(2) + (y - sy).powi(2)).sqrt() > min_separation * v.min(sv)
+        });
+        // A saddle between two seeds must dip: require the straight path between them to leave
+        // the core (distance below half the weaker peak) somewhere.
+        let dips = seeds.iter().all(|&(sv, s)| {
+            let (sx, sy) = ((s % w) as f32, (s / w) as f32);
+            let steps = ((x - sx).abs().max((y - sy).abs()) as usize).max(1);
+            (0..=steps).any(|k| {
+                let t = k as f32 / steps as f32;
+                let (px, py) = ((x + (sx - x) * t).round() as usize, (y + (sy - y) * t).round() as usize);
+                d[py.min(h - 1) * w + px.min(w - 1)] < 0.6 * v.min(sv)
+            })
+        });
+        if far && dips {
+            seeds.push((v, i));
+        }
+    }
+    let mut lab = vec![0u32; w * h];
+    if seeds.len() < 2 {
+        for (l, &b) in lab.iter_mut().zip(inside) {
+            *l = u32::from(b);
+        }
+        return (lab, u32::from(inside.iter().any(|&b| b)));
+    }
+    // Flood from the seeds in order of decreasing distance (priority queue on quantised
+    // distance, ties by pixel index: deterministic).
+    let mut heap = std::collections::BinaryHeap::new();
+    for (k, &(_, i)) in seeds.iter().enumerate() {
+        lab[i] = k as u32 + 1;
+        heap.push(((d[i] * 100.0) as i64, std::cmp::Reverse(i)));
+    }
+    while let Some((_, std::cmp::Reverse(i))) = heap.pop() {
+        let (x, y) = (i % w, i / w);
+        for dy in -1i64..=1 {
+            for dx in -1i64..=1 {
+                let (nx, ny) = (x as i64 + dx, y as i64 + dy);
+                if nx < 0 || ny < 0 || nx >= w as i64 || ny >= h as i64 {
+                    continue;
+                }
+                let j = ny as usize * w + nx as usize;
+                if inside[j] && lab[j] == 0 {
+                    lab[j] = lab[i];
+                    heap.push(((d[j] * 100.0) as i64, std::cmp::Reverse(j)));
+                }
+            }
+        }
+    }
+    (lab, seeds.len() as u32)
+}
+
+/// One candidate instance: pixel indices of the whole image.
+struct Region {
+    pixels: Vec<usize>,
+}
+
+fn window(pixels: &[usize], w: usize) -> (usize, usize, usize, usize) {
+    let (mut x0, mut y0, mut x1, mut y1) = (usize::MAX, usize::MAX, 0, 0);
+    for &i in pixels {
+        let (x, y) = (i % w, i / w);
+        x0 = x0.min(x);
+        y0 = y0.min(y);
+        x1 = x1.max(x);
+        y1 = y1.max(y);
+    }
+    (x0, y0, x1 + 1, y1 + 1)
+}
+
+fn local_mask(pixels: &[usize], w: usize) -> LocalMask {
+    let (x0, y0, x1, y1) = window(pixels, w);
+    let (mw, mh) = (x1 - x0, y1 - y0);
+    let mut bits = vec![false; mw * mh];
+    for &i in pixels {
+        bits[(i / w - y0) * mw + (i % w - x0)] = true;
+    }
+    LocalMask { x: x0 as u32, y: y0 as u32, w: mw as u32, h: mh as u32, bits }
+}
+
+/// Elongation: ratio of the standard deviations along the principal axes.
+fn elongation(pixels: &[usize], w: usize) -> f32 {
+    let n = pixels.len() as f64;
+    let (mut sx, mut sy) = (0.0, 0.0);
+    for &i in pixels {
+        sx += (i % w) as f64;
+        sy += (i / w) as f64;
+    }
+    let (mx, my) = (sx / n, sy / n);
+    let (mut cxx, mut cyy, mut cxy) = (0.0, 0.0, 0.0);
+    for &i in pixels {
+        let (dx, dy) = ((i % w) as f64 - mx, (i / w) as f64 - my);
+        cxx += dx * dx;
+        cyy += dy * dy;
+        cxy += dx * dy;
+    }
+    let (a, b, c) = (cxx / n + 1.0 / 12.0, cyy / n + 1.0 / 12.0, cxy / n);
+    let disc = (((a - b) / 2.0).powi(2) + c * c).sqrt();
+    let (l1, l2) = ((a + b) / 2.0 + disc, ((a + b) / 2.0 - disc).max(1.0 / 12.0));
+    (l1 / l2).sqrt() as f32
+}
+
+/// Mean value inside and in a 2-pixel ring around a region.
+fn contrast(f: &Features, pixels: &[usize]) -> (f32, f32) {
+    let (x0, y0, x1, y1) = window(pixels, f.w);
+    let (wx0, wy0) = (x0.saturating_sub(2), y0.saturating_sub(2));
+    let (wx1, wy1) = ((x1 + 2).min(f.w), (y1 + 2).min(f.h));
+    let ww = wx1 - wx0;
+    let mut inside = vec![false; ww * (wy1 - wy0)];
+    let mut vin = 0.0f64;
+    for &i in pixels {
+        inside[(i / f.w - wy0) * ww + (i % f.w - wx0)] = true;
+        vin += f64::from(f.val[i]);
+    }
+    let (mut vring, mut nring) = (0.0f64, 0usize);
+    for y in wy0..wy1 {
+        for x in wx0..wx1 {
+            if inside[(y - wy0) * ww + (x - wx0)] {
+                continue;
+            }
+            let near = (-2i64..=2).any(|dy| {
+                (-2i64..=2).any(|dx| {
+                    let (nx, ny) = (x as i64 + dx - wx0 as i64, y as i64 + dy - wy0 as i64);
+                    nx >= 0
+                        && ny >= 0
+                        && (nx as usize) < ww
+                        && (ny as usize) < wy1 - wy0
+                        && inside[ny as usize * ww + nx as usize]
+                })
+            });
+            if near {
+                vring += f64::from(f.val[y * f.w + x]);
+                nring += 1;
+            }
+        }
+    }
+    let mean_in = (vin / pixels.len() as f64) as f32;
+    let mean_ring = if nring > 0 { (vring / nring as f64) as f32 } else { mean_in };
+    (mean_in, mean_in - mean_ring)
+}
+
+/// Regions after steps 1–3 of the module doc (no filtering), restricted to `allowed` pixels.
+fn regions(f: &Features, c: &ClassicalConfig, allowed: Option<&[bool]>, split: bool) -> Vec<Region> {
+    let n_px = f.w * f.h;
+    let core: Vec<bool> = (0..n_px).map(|i| allowed.is_none_or(|a| a[i]) && f.is_core(i, c)).collect();
+    let (mut lab, n) = components(f, &core);
+    let mut area = vec![0usize; n as usize + 1];
+    for &l in &lab {
+        area[l as usize] += 1;
+    }
+    for l in lab.iter_mut() {
+        if *l > 0 && area[*l as usize] < c.core_min_area {
+            *l = 0;
+        }
+    }
+    grow(f, &mut lab, n, c, allowed);
+    let mut pix: Vec<Vec<usize>> = vec![Vec::new(); n as usize + 1];
+    for (i, &l) in lab.iter().enumerate() {
+        if l > 0 {
+            pix[l as usize].push(i);
+        }
+    }
+    pix.into_iter()
+        .skip(1)
+        .filter(|p| !p.is_empty())
+        .par_bridge()
+        .flat_map_iter(|p| {
+            if !split {
+                return vec![Region { pixels: p }];
+            }
+            let (x0, y0, x1, y1) = window(&p, f.w);
+            let (ww, wh) = (x1 - x0, y1 - y0);
+            let mut inside = vec![false; ww * wh];
+            for &i in &p {
+                inside[(i / f.w - y0) * ww + (i % f.w - x0)] = true;
+            }
+            let (parts, k) = split_region(&inside, ww, wh, c.split_min_peak, c.split_min_separation);
+            let mut out: Vec<Vec<usize>> = vec![Vec::new(); k as usize];
+            for (j, &l) in parts.iter().enumerate() {
+                if l > 0 {
+                    out[l as usize - 1].push((y0 + j / ww) * f.w + x0 + j % ww);
+                }
+            }
+            out.into_iter().filter(|o| !o.is_empty()).map(|pixels| Region { pixels }).collect::<Vec<_>>()
+        })
+        .collect::<Vec<_>>()
+        .into_iter()
+        .collect()
+}
+
+/// The classical detector (module doc).
+#[derive(Clone, Debug)]
+pub struct ClassicalDetector {
+    cfg: ClassicalConfig,
+}
+
+impl ClassicalDetector {
+    pub fn new(cfg: ClassicalConfig) -> Result<Self, PerceiveError> {
+        cfg.validate().map_err(PerceiveError::Config)?;
+        Ok(Self { cfg })
+    }
+}
+
+impl Detector for ClassicalDetector {
+    fn name(&self) -> &'static str {
+        "classical"
+    }
+
+    fn detect(&mut self, img: &RgbImage) -> Result<Vec<Detection>, PerceiveError> {
+        let c = &self.cfg;
+        let f = Features::new(img);
+        let mut regs = regions(&f, c, None, true);
+        // par_bridge does not keep order: sort by first pixel for determinism.
+        regs.sort_by_key(|r| r.pixels.iter().copied().min().unwrap_or(0));
+        let scale = (f.w as f32 / c.reference_width as f32).powi(2);
+        let mut dets: Vec<Detection> = regs
+            .par_iter()
+            .filter_map(|r| {
+                let a = r.pixels.len() as f32 / scale;
+                let el = elongation(&r.pixels, f.w);
+                if a < c.min_area as f32 || a > c.max_area as f32 || el > c.max_elongation {
+                    return None;
+                }
+                let (v, con) = contrast(&f, &r.pixels);
+                if v < c.min_value || con < c.min_contrast {
+                    return None;
+                }
+                let n = r.pixels.len() as f32;
+                let hue = r.pixels.iter().map(|&i| f.hue[i]).sum::<f32>() / n;
+                let sat = r.pixels.iter().map(|&i| f.sat[i]).sum::<f32>() / n;
+                let x = [a.ln(), el.ln(), hue, sat, v, con];
+                let z = c.score_bias + x.iter().zip(&c.score_weights).map(|(x, w)| x * w).sum::<f32>();
+                let score = 1.0 / (1.0 + (-z).exp());
+                if score < c.min_score {
+                    return None;
+                }
+                let m = local_mask(&r.pixels, f.w);
+                let bbox = BBox::new(m.x as f32, m.y as f32, (m.x + m.w) as f32, (m.y + m.h) as f32);
+                Some(Detection { bbox, score, class: 0, mask: Some(m) })
+            })
+            .collect();
+        dets.sort_by(|a, b| {
+            b.score
+                .total_cmp(&a.score)
+                .then(a.bbox.y0.total_cmp(&b.bbox.y0))
+                .then(a.bbox.x0.total_cmp(&b.bbox.x0))
+        });
+        Ok(dets)
+    }
+}
+
+/// The classical segmenter (module doc).
+#[derive(Clone, Debug)]
+pub struct ClassicalSegmenter {
+    cfg: ClassicalConfig,
+}
+
+impl ClassicalSegmenter {
+    pub fn new(cfg: ClassicalConfig) -> Result<Self, PerceiveError> {
+        cfg.validate().map_err(PerceiveError::Config)?;
+        Ok(Self { cfg })
+    }
+}
+
+impl Segmenter for ClassicalSegmenter {
+    fn name(&self) -> &'static str {
+        "classical"
+    }
+
+    fn segment(&mut self, img: &RgbImage, dets: &[Detection]) -> Result<Vec<LocalMask>, PerceiveError> {
+        let needs_features = dets.iter().any(|d| d.mask.is_none());
+        let f = needs_features.then(|| Features::new(img));
+        let (w, h) = img.dimensions();
+        Ok(dets
+            .iter()
+            .map(|d| {
+                if let Some(m) = &d.mask {
+                    return m.clone();
+                }
+                let f = f.as_ref().expect("features are computed when a mask is missing");
+                let (x0, y0, x1, y1) = d.bbox.pixel_range(w, h);
+                let mut allowed = vec![false; f.w * f.h];
+                for y in y0..y1 {
+                    for x in x0..x1 {
+                        allowed[(y * w + x) as usize] = true;
+                    }
+                }
+                let regs = regions(f, &self.cfg, Some(&allowed), false);
+                match regs.into_iter().max_by_key(|r| (r.pixels.len(), std::cmp::Reverse(r.pixels[0]))) {
+                    Some(r) => local_mask(&r.pixels, f.w),
+                    None => LocalMask { x: x0, y: y0, w: 0, h: 0, bits: vec![] },
+                }
+            })
+            .collect())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use image::Rgb;
+
+    /// Defaults with areas in the test images' own pixels (they are 80 px wide, not 480).
+    fn test_cfg() -> ClassicalConfig {
+        ClassicalConfig { reference_width: 80, ..Default::default() }
+    }
+
+    /// Soil-brown background with pale straw ellipses (heads) of the given centres and half axes.
+    fn scene(heads: &[(f32, f32, f32, f32)]) -> RgbImage {
+        RgbImage::from_fn(80, 60, |x, y| {
+            let (xf, yf) = (x as f32 + 0.5, y as f32 + 0.5);
+            let inside =
+                heads.iter().any(|&(cx, cy, a, b)| ((xf - cx) / a).powi(2) + ((yf - cy) / b).powi(2) <= 1.0);
+            if inside {
+                Rgb([214, 200, 140])
+            } else if (x + y) % 7 == 0 {
+                Rgb([120, 104, 84])
+            } else {
+                Rgb([110, 95, 78])
+            }
+        })
+    }
+
+    #[test]
+    fn finds_isolated_heads_with_their_masks() {
+        let img = scene(&[(20.0, 20.0, 8.0, 3.0), (55.0, 40.0, 3.0, 9.0)]);
+        let dets = ClassicalDetector::new(test_cfg()).unwrap().detect(&img).unwrap();
+        assert_eq!(dets.len(), 2, "{dets:?}");
+        let mut boxes: Vec<BBox> = dets.iter().map(|d| d.bbox).collect();
+        boxes.sort_by(|a, b| a.x0.total_cmp(&b.x0));
+        // Ellipse 1 covers pixel centres x in (12, 28), y in (17, 23): pixels 12..28, 17..23.
+        assert_eq!(boxes[0], BBox::new(12.0, 17.0, 28.0, 23.0));
+        assert_eq!(boxes[1], BBox::new(52.0, 31.0, 58.0, 49.0));
+        for d in &dets {
+            assert!(d.score > 0.5 && d.score < 1.0);
+            let m = d.mask.as_ref().unwrap();
+            assert_eq!((m.x as f32, m.y as f32), (d.bbox.x0, d.bbox.y0));
+        }
+    }
+
+    #[test]
+    fn splits_two_heads_touching_end_to_end() {
+        // Two ellipses 7 px wide along x, 19 px apart: they touch in a 2-pixel neck at x = 29.
+        let img = scene(&[(20.0, 30.0, 10.0, 3.5), (39.0, 30.0, 10.0, 3.5)]);
+        let dets = ClassicalDetector::new(test_cfg()).unwrap().detect(&img).unwrap();
+        assert_eq!(dets.len(), 2, "{:?}", dets.iter().map(|d| d.bbox).collect::<Vec<_>>());
+        let mut xs: Vec<(f32, f32)> = dets.iter().map(|d| (d.bbox.x0, d.bbox.x1)).collect();
+        xs.sort_by(|a, b| a.0.total_cmp(&b.0));
+        // The cut lies near the neck at x = 29.
+        assert!(xs[0].0 <= 11.0 && (26.0..=32.0).contains(&xs[0].1), "{xs:?}");
+        assert!((26.0..=32.0).contains(&xs[1].0) && xs[1].1 >= 47.0, "{xs:?}");
+        // Without splitting (peak threshold above any distance) they stay one region.
+        let c = ClassicalConfig { split_min_peak: 100.0, ..test_cfg() };
+        assert_eq!(ClassicalDetector::new(c).unwrap().detect(&img).unwrap().len(), 1);
+    }
+
+    #[test]
+    fn rejects_green_leaves_and_dark_soil() {
+        let img = RgbImage::from_fn(40, 30, |x, y| {
+            if (10..30).contains(&x) && (12..16).contains(&y) {
+                Rgb([70, 140, 50])
+            } else {
+                Rgb([110, 95, 78])
+            }
+        });
+        assert!(ClassicalDetector::new(test_cfg()).unwrap().detect(&img).unwrap().is_empty());
+    }
+
+    #[test]
+    fn segmenter_fills_boxes_of_other_detectors() {
+        let img = scene(&[(20.0, 20.0, 8.0, 3.0)]);
+        let det = Detection { bbox: BBox::new(5.0, 10.0, 35.0, 30.0), score: 0.9, class: 0, mask: None };
+        let m = ClassicalSegmenter::new(test_cfg()).unwrap().segment(&img, &[det]).unwrap();
+        assert_eq!((m[0].x, m[0].y, m[0].w, m[0].h), (12, 17, 16, 6));
+        let empty = Detection { bbox: BBox::new(60.0, 40.0, 70.0, 50.0), score: 0.9, class: 0, mask: None };
+        let m = ClassicalSegmenter::new(test_cfg()).unwrap().segment(&img, &[empty]).unwrap();
+        assert_eq!(m[0].area(), 0);
+    }
+
+    #[test]
+    fn split_region_hand_made_dumbbell() {
+        // Two 7x7 squares joined by a 5-pixel bridge one pixel thick: peaks 4 at x = 3 and 15.
+        let (w, h) = (19, 7);
+        let inside: Vec<bool> = (0..w * h)
+            .map(|i| {
+                let (x, y) = (i % w, i / w);
+                !(7..12).contains(&x) || y == 3
+            })
+            .collect();
+        let (lab, k) = split_region(&inside, w, h, 2.5, 2.5);
+        assert_eq!(k, 2);
+        assert_ne!(lab[3 * w + 3], lab[3 * w + 15]);
+        assert!(lab.iter().zip(&inside).all(|(&l, &b)| (l > 0) == b));
+        // A single square has one part.
+        let sq = vec![true; 49];
+        assert_eq!(split_region(&sq, 7, 7, 2.0, 2.5).1, 1);
+    }
+
+    #[test]
+    fn config_ranges() {
+        assert!(ClassicalConfig::default().validate().is_ok());
+        let c = ClassicalConfig { hue_min: 80.0, ..Default::default() };
+        assert!(c.validate().unwrap_err().contains("classical.hue_min"));
+    }
+}
