@@ -92,9 +92,9 @@ fn compile(path: &Path) -> Result<Vec<u32>, String> {
         ValidationFlags::all() - ValidationFlags::CONTROL_FLOW_UNIFORMITY,
         Capabilities::PUSH_CONSTANT | Capabilities::SUBGROUP | Capabilities::SUBGROUP_BARRIER,
     );
-    validator
-        .subgroup_stages(ShaderStages::COMPUTE)
-        .subgroup_operations(SubgroupOperationSet::BASIC | SubgroupOperationSet::ARITHMETIC);
+    validator.subgroup_stages(ShaderStages::COMPUTE).subgroup_operations(
+        SubgroupOperationSet::BASIC | SubgroupOperationSet::VOTE | SubgroupOperationSet::ARITHMETIC,
+    );
     let info = validator.validate(&module).map_err(|e| e.emit_to_string(&src))?;
     let options = spv::Options {
         lang_version: (1, 3),

@@ -65,6 +65,20 @@ pub struct Config {
     #[serde(default)]
     pub mqtt: MqttConfig,
     pub storage: StorageConfig,
+    /// The simulated plot that `mock` cameras see (daemon module); absent: a test pattern.
+    #[serde(default)]
+    pub simulation: Option<SimulationConfig>,
+}
+
+/// What the mock cameras of a simulated rig look at: `sim::Scene::generate(preset, seed)`.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimulationConfig {
+    /// Simulator preset: tiny, small, plot or full (the cameras' intrinsics must match it).
+    pub preset: String,
+    /// Seed of the simulated plot and its sensor noise.
+    #[serde(default)]
+    pub seed: u64,
 }
 
 #[derive(Clone, Debug, Deserialize)]
@@ -84,6 +98,8 @@ pub enum CameraBackend {
     Mock,
     /// Serves the frames of a dataset folder (`replay_dir`).
     Replay,
+    /// GigE Vision / USB3 Vision camera through libaravis (`aravis` table; cargo feature `aravis`).
+    Aravis,
 }
 
 #[derive(Clone, Debug, Deserialize)]
@@ -104,6 +120,9 @@ pub struct CameraConfig {
     /// Dataset folder to serve, `replay` backend only.
     #[serde(default)]
     pub replay_dir: Option<PathBuf>,
+    /// Device, sensor format, GigE packet size/delay, buffers, trigger: `aravis` backend only.
+    #[serde(default)]
+    pub aravis: Option<wheat3dgs_hal::aravis::AravisSettings>,
 }
 
 /// A rigid transform as a unit quaternion `(w, x, y, z)` and a translation in metres.
@@ -130,6 +149,10 @@ impl PoseConfig {
 pub enum MotionBackend {
     /// Simulated rig motion with fault injection from `faults`.
     Mock,
+    /// The controller is driven over MQTT (`mqtt` table): goal topic out, arrival topic in.
+    Mqtt,
+    /// The controller is driven by running an executable (`command` table).
+    Command,
 }
 
 #[derive(Clone, Debug, Deserialize)]
@@ -148,6 +171,12 @@ pub struct MotionConfig {
     /// Behaviour and faults of the simulated motion, `mock` backend only.
     #[serde(default)]
     pub mock: Option<MockRigConfig>,
+    /// Broker, topics and travel box of the MQTT motion bridge, `mqtt` backend only.
+    #[serde(default)]
+    pub mqtt: Option<crate::rig::MqttRigSettings>,
+    /// Executable and travel box of the command motion bridge, `command` backend only.
+    #[serde(default)]
+    pub command: Option<crate::rig::CommandRigSettings>,
 }
 
 fn default_tolerance_m() -> f64 {
@@ -205,6 +234,16 @@ pub struct CaptureConfig {
     pub timeout_ms: u64,
     /// Re-trigger attempts for a camera that timed out.
     pub retries: u32,
+    /// A scan proceeds (degraded) while at least this many cameras deliver; fewer fails it.
+    pub min_cameras: u32,
+    /// A camera without a frame for this long (seconds) is offline (event `camera_lost`).
+    pub offline_after_s: f64,
+    /// First delay between reconnect attempts of an offline camera, seconds; doubles per failure.
+    pub reconnect_min_s: f64,
+    /// Longest delay between reconnect attempts, seconds.
+    pub reconnect_max_s: f64,
+    /// Upper bound of one whole position capture (arm, trigger, all grabs and retries), seconds.
+    pub position_timeout_s: f64,
 }
 
 impl CaptureConfig {
@@ -227,6 +266,11 @@ impl Default for CaptureConfig {
             pixel_format: PixelFormat::Rgb8,
             timeout_ms: 2000,
             retries: 2,
+            min_cameras: 9,
+            offline_after_s: 10.0,
+            reconnect_min_s: 1.0,
+            reconnect_max_s: 60.0,
+            position_timeout_s: 120.0,
         }
     }
 }
@@ -249,11 +293,31 @@ pub struct PipelineConfig {
     /// Images are downscaled by this factor before training (1 = full resolution).
     pub downscale: u32,
     pub seed: u64,
+    /// Datasets processed at the same time by the daemon (each is CPU/GPU heavy).
+    pub max_concurrent: u32,
+    /// 2D detection and segmentation (`[pipeline.perceive]`, the `[perceive]` table of
+    /// `wheatd detect --config`): detector, segmenter, model files, thresholds.
+    pub perceive: crate::perceive::PerceiveConfig,
+    /// Keep a dataset's existing masks instead of detecting again (datasets that come with
+    /// masks, e.g. the paper's release layout).
+    pub reuse_masks: bool,
+    /// Cleaning and trait extraction (`[pipeline.traits]`, reference defaults).
+    pub traits: crate::phenotype::TraitParams,
 }
 
 impl Default for PipelineConfig {
     fn default() -> Self {
-        Self { splat_backend: SplatBackend::Vulkan, steps: 7000, max_gaussians: 0, downscale: 1, seed: 0 }
+        Self {
+            splat_backend: SplatBackend::Vulkan,
+            steps: 7000,
+            max_gaussians: 0,
+            downscale: 1,
+            seed: 0,
+            max_concurrent: 1,
+            perceive: crate::perceive::PerceiveConfig::default(),
+            reuse_masks: false,
+            traits: crate::phenotype::TraitParams::default(),
+        }
     }
 }
 
@@ -266,6 +330,11 @@ pub struct MqttConfig {
     pub prefix: String,
     pub client_id: String,
     pub keepalive_s: u64,
+    /// MQTT user name (the password is never in the config: see `password_file`).
+    pub username: Option<String>,
+    /// File holding the MQTT password; default `$CREDENTIALS_DIRECTORY/mqtt-password` (systemd
+    /// `LoadCredential=`) when that exists.
+    pub password_file: Option<PathBuf>,
 }
 
 impl Default for MqttConfig {
@@ -275,6 +344,8 @@ impl Default for MqttConfig {
             prefix: "wheat3dgs/<rig_id>".into(),
             client_id: "wheatd".into(),
             keepalive_s: 30,
+            username: None,
+            password_file: None,
         }
     }
 }
@@ -290,6 +361,9 @@ pub struct StorageConfig {
     /// Keep raw images of this many nights (results are kept forever).
     #[serde(default = "default_keep_nights")]
     pub keep_nights: u32,
+    /// Raw captures are pruned, oldest processed first, while they take more than this, GiB.
+    #[serde(default)]
+    pub raw_budget_gb: Option<f64>,
 }
 
 fn default_min_free_gb() -> f64 {
@@ -395,9 +469,24 @@ impl Config {
                         Some(_) => {}
                     }
                 }
+                CameraBackend::Aravis => {
+                    if c.faults.is_some() {
+                        push(format!("{p}.faults"), "only for backend \"mock\"".into());
+                    }
+                    if c.replay_dir.is_some() {
+                        push(format!("{p}.replay_dir"), "only for backend \"replay\"".into());
+                    }
+                }
             }
+            crate::cameras::validate_camera_hardware(&p, c, c.backend == CameraBackend::Aravis, &mut push);
         }
         let m = &self.rig.motion;
+        let motion_backend = match m.backend {
+            MotionBackend::Mock => "mock",
+            MotionBackend::Mqtt => "mqtt",
+            MotionBackend::Command => "command",
+        };
+        crate::cameras::validate_motion_bridges(m, motion_backend, &mut push);
         if !(m.tolerance_m > 0.0 && m.tolerance_m.is_finite()) {
             push("rig.motion.tolerance_m".into(), format!("must be > 0, found {}", m.tolerance_m));
         }
@@ -474,6 +563,19 @@ impl Config {
                 format!("expected an IANA zone like \"Europe/Zurich\" or \"UTC\", found {:?}", s.timezone),
             );
         }
+        // Shape problems are reported above; this adds what only the scheduler knows (unknown
+        // zone names, patterns that never occur), once per key.
+        let tz_shape_ok = !s.timezone.is_empty() && (s.timezone == "UTC" || s.timezone.contains('/'));
+        if let Err(e) = crate::daemon::schedule::Schedule::from_config(s) {
+            let shape_ok = match e.key {
+                "schedule.cron" => validate_cron(&s.cron).is_ok(),
+                "schedule.timezone" => tz_shape_ok,
+                _ => parse_hh_mm(&s.window_end).is_some(),
+            };
+            if shape_ok {
+                push(e.key.into(), e.message);
+            }
+        }
         if parse_hh_mm(&s.window_end).is_none() {
             push("schedule.window_end".into(), format!("expected HH:MM, found {:?}", s.window_end));
         }
@@ -485,6 +587,43 @@ impl Config {
         if c.timeout_ms == 0 {
             push("capture.timeout_ms".into(), "must be > 0".into());
         }
+        if c.min_cameras == 0 || c.min_cameras as usize > self.rig.cameras.len().max(1) {
+            push(
+                "capture.min_cameras".into(),
+                format!(
+                    "must be 1..={} (the cameras configured), found {}",
+                    self.rig.cameras.len(),
+                    c.min_cameras
+                ),
+            );
+        }
+        for (key, v) in [
+            ("offline_after_s", c.offline_after_s),
+            ("reconnect_min_s", c.reconnect_min_s),
+            ("reconnect_max_s", c.reconnect_max_s),
+            ("position_timeout_s", c.position_timeout_s),
+        ] {
+            if !(v > 0.0 && v.is_finite()) {
+                push(format!("capture.{key}"), format!("must be > 0 seconds, found {v}"));
+            }
+        }
+        if c.reconnect_max_s < c.reconnect_min_s {
+            push(
+                "capture.reconnect_max_s".into(),
+                format!(
+                    "must be >= capture.reconnect_min_s ({}), found {}",
+                    c.reconnect_min_s, c.reconnect_max_s
+                ),
+            );
+        }
+        if let Some(sim) = &self.simulation {
+            if sim.preset.parse::<crate::sim::Preset>().is_err() {
+                push(
+                    "simulation.preset".into(),
+                    format!("expected one of tiny, small, plot, full, found {:?}", sim.preset),
+                );
+            }
+        }
 
         let pi = &self.pipeline;
         if pi.steps == 0 {
@@ -492,6 +631,12 @@ impl Config {
         }
         if pi.downscale == 0 {
             push("pipeline.downscale".into(), "must be >= 1".into());
+        }
+        for i in crate::pipeline::validate_pipeline(self) {
+            push(i.path, i.message);
+        }
+        if pi.max_concurrent == 0 {
+            push("pipeline.max_concurrent".into(), "must be >= 1".into());
         }
 
         let mq = &self.mqtt;
@@ -511,6 +656,14 @@ impl Config {
         }
         if !(st.min_free_gb >= 0.0) {
             push("storage.min_free_gb".into(), format!("must be >= 0, found {}", st.min_free_gb));
+        }
+        if let Some(b) = st.raw_budget_gb {
+            if !(b > 0.0 && b.is_finite()) {
+                push("storage.raw_budget_gb".into(), format!("must be > 0, found {b}"));
+            }
+        }
+        if mq.username.as_deref().is_some_and(str::is_empty) {
+            push("mqtt.username".into(), "must not be empty (leave it out for anonymous access)".into());
         }
         v
     }
@@ -594,7 +747,7 @@ mod tests {
 
     #[test]
     fn shipped_configs_are_valid() {
-        for f in ["config/demo.toml", "config/fip.toml"] {
+        for f in ["config/demo.toml", "config/fip.toml", "config/fake-gige.toml"] {
             let path = Path::new(env!("CARGO_MANIFEST_DIR")).join(f);
             if let Err(e) = Config::load(&path) {
                 panic!("{e}");

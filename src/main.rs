@@ -71,9 +71,14 @@ enum Command {
         /// position learning-rate decay); densification stays every 100 steps.
         #[arg(long, default_value_t = wheat3dgs::splat::train::REFERENCE_STEPS)]
         steps: u64,
-        /// Compute backend; `cpu` (the reference implementation) is the only one today.
+        /// Compute backend: `cpu` (the reference implementation) or `vulkan` (the whole step on
+        /// a Vulkan device; without one it falls back to `cpu` with a warning).
         #[arg(long, default_value = "cpu")]
         backend: String,
+        /// Vulkan device for `--backend vulkan`: `auto` (prefers a discrete GPU), an index or a
+        /// name substring as listed in the error for a wrong value.
+        #[arg(long, default_value = "auto")]
+        device: String,
         /// Hard cap on the number of Gaussians (edge memory budget); densification keeps the
         /// highest-gradient candidates that fit. No cap by default.
         #[arg(long)]
@@ -84,6 +89,27 @@ enum Command {
         /// RAM budget for decoded training images, MiB (least recently used ones are dropped).
         #[arg(long, default_value_t = 1024)]
         image_cache_mb: u64,
+    },
+    /// Benchmark of 3DGS training steps, Vulkan and CPU backends on the same synthetic scenes:
+    /// steps/s, peak memory and GPU time per stage (release builds only give useful figures).
+    BenchSplat {
+        /// Gaussian counts to run, comma-separated.
+        #[arg(long, default_value = "5000,20000", value_delimiter = ',')]
+        gaussians: Vec<usize>,
+        /// Image width and height.
+        #[arg(long, default_value_t = 320)]
+        width: u32,
+        #[arg(long, default_value_t = 240)]
+        height: u32,
+        /// Timed steps per backend and scene (after one warm-up step).
+        #[arg(long, default_value_t = 10)]
+        steps: u32,
+        /// Vulkan device: auto, an index or a name substring.
+        #[arg(long, default_value = "auto")]
+        device: String,
+        /// Skip the CPU backend.
+        #[arg(long)]
+        no_cpu: bool,
     },
     /// 2D wheat head detection and segmentation of every view: writes DATASET/masks/<view>.json
     /// (COCO RLE, bbox, score) and DATASET/masks/overlay/<view>.png; scores against gt/masks when
@@ -125,10 +151,130 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// 3D wheat head instances from per-view masks and RESULT/gaussians.ply (FlashSplat lifting,
+    /// match-and-fine-tune association): rewrites RESULT/gaussians.ply with `instance` and writes
+    /// heads/<id>.ply, instance_masks/<view>.json (held-out views), segmentation.csv and .json.
+    Segment {
+        /// The dataset folder (sparse/0, masks/ or gt/masks/).
+        dataset: PathBuf,
+        /// The result folder holding the trained gaussians.ply.
+        result: PathBuf,
+        /// Masks to lift: detected (DATASET/masks/, from `wheatd detect`) or gt (DATASET/gt/masks/).
+        #[arg(long, default_value = "detected")]
+        masks: String,
+        /// Match criterion: iou (the reference code) or precision (the paper's text).
+        #[arg(long, default_value = "iou")]
+        criterion: String,
+        /// Threshold of the criterion (default 0.6 for iou, 0.8 for precision).
+        #[arg(long)]
+        threshold: Option<f64>,
+        /// FlashSplat background bias, -1 < bias < 1 (the reference: 0).
+        #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
+        background_bias: f32,
+        /// Seed of the order in which masks are visited.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Print segmentation.json instead of the summary.
+        #[arg(long)]
+        json: bool,
+    },
+    /// The whole pipeline on a dataset: detection -> splats -> instances -> traits -> report.
+    /// Writes the result folder (gaussians.ply, heads/, heads.csv, rows.csv, summary.json,
+    /// metrics.json, report.html); stages whose outputs are current are not redone.
+    Process {
+        /// The dataset folder (images/, sparse/0, plot.json; gt/ for simulated plots).
+        dataset: PathBuf,
+        /// Result folder (created).
+        #[arg(long)]
+        out: PathBuf,
+        /// TOML file whose [pipeline] table (and rig.id) gives the settings; flags override it.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Training steps (default: the config's pipeline.steps, else 2000).
+        #[arg(long)]
+        steps: Option<u64>,
+        /// Training backend: cpu or vulkan (default: the config's, else cpu).
+        #[arg(long)]
+        backend: Option<String>,
+        /// Hard cap on the number of Gaussians.
+        #[arg(long)]
+        max_gaussians: Option<usize>,
+        /// Seed of every stage (default: the config's pipeline.seed, else 0).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// 2D detector: classical or yolov5-onnx (models from the config's [pipeline.perceive]).
+        #[arg(long)]
+        detector: Option<String>,
+        /// Keep the dataset's masks when every training view has some.
+        #[arg(long)]
+        reuse_masks: bool,
+        /// Segment from the simulator's gt/masks (isolates the detector; simulated datasets only).
+        #[arg(long)]
+        gt_masks: bool,
+        /// Redo every stage.
+        #[arg(long)]
+        force: bool,
+        /// Rig id of the summary's msg_id (default: the config's rig.id, else "local").
+        #[arg(long)]
+        rig_id: Option<String>,
+        /// Scan id (default: the dataset folder's name).
+        #[arg(long)]
+        scan_id: Option<String>,
+        /// Capture time, RFC 3339 (default: the newest image's modification time).
+        #[arg(long)]
+        captured_at: Option<String>,
+    },
+    /// The daemon (what systemd starts): nightly scans on the schedule, processing, MQTT.
+    Run {
+        /// The TOML config file.
+        #[arg(long)]
+        config: PathBuf,
+        /// Broker URL overriding mqtt.url, e.g. mqtt://127.0.0.1:18830.
+        #[arg(long)]
+        mqtt: Option<String>,
+    },
+    /// One scan now (every plot, or --plot), its processing and publishing, then exit.
+    Scan {
+        /// The TOML config file.
+        #[arg(long)]
+        config: PathBuf,
+        /// Scan only this plot id.
+        #[arg(long)]
+        plot: Option<String>,
+        /// Broker URL overriding mqtt.url.
+        #[arg(long)]
+        mqtt: Option<String>,
+    },
+    /// A simulated night of one `small` plot (mock rig and cameras), published over MQTT
+    /// (embedded broker unless --mqtt), with a table of per-row traits against ground truth.
+    Demo {
+        /// Broker URL; default: the embedded broker (cargo feature `embedded-broker`).
+        #[arg(long)]
+        mqtt: Option<String>,
+        /// Keep the storage root (scans, results, state) in this folder.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Training steps (default 500; a real night uses the config's pipeline.steps).
+        #[arg(long)]
+        steps: Option<u32>,
+    },
     /// Validate a config file; every error names its key path (exit 2 on errors).
     CheckConfig {
         /// The TOML config file.
         file: PathBuf,
+    },
+    /// Discover and list cameras (Aravis), test-trigger each configured camera and print the
+    /// trigger-to-frame latency and the timestamp spread across cameras.
+    Cameras {
+        /// The TOML config file.
+        #[arg(long)]
+        config: PathBuf,
+        /// Test triggers per camera, and synchronized rounds across all cameras.
+        #[arg(long, default_value_t = 10)]
+        triggers: u32,
+        /// Print the report as JSON.
+        #[arg(long)]
+        json: bool,
     },
 }
 
@@ -153,6 +299,20 @@ enum EvalCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Novel-view instance masks against ground truth on the held-out views (cameras 11, 12):
+    /// pixel IoU/precision/recall/F1, instance precision/recall, merged and split heads.
+    Masks {
+        /// The dataset folder (with gt/masks/).
+        dataset: PathBuf,
+        /// The result folder whose gaussians.ply has `instance` (from `wheatd segment`).
+        result: PathBuf,
+        /// IoU at which a rendered head matches a ground-truth head.
+        #[arg(long, default_value_t = 0.5)]
+        iou: f64,
+        /// Print the report as JSON.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 /// An error that maps to exit code 2 (bad usage or bad config).
@@ -162,9 +322,12 @@ struct UsageError(String);
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    // Default level info; the embedded demo broker's own (rumqttd) logs are off unless RUST_LOG
+    // asks for them: a broker problem shows up as our client's connection errors anyway.
     tracing_subscriber::fmt()
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "info,rumqttd=off".into()),
         )
         .with_writer(std::io::stderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
@@ -185,6 +348,73 @@ fn main() -> ExitCode {
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::CheckConfig { file } => check_config(&file),
+        Command::Cameras { config, triggers, json } => {
+            let cfg = Config::load(&config).map_err(|e| usage(e.to_string()))?;
+            let report = wheat3dgs::cameras::cameras_command(&cfg, triggers)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                print!("{}", wheat3dgs::cameras::format_report(&report));
+            }
+            let failed = report.cameras.iter().filter(|c| c.frames < c.triggers).count();
+            if failed > 0 {
+                anyhow::bail!(
+                    "{failed} of {} configured cameras did not deliver every test frame",
+                    report.cameras.len()
+                );
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Process {
+            dataset,
+            out,
+            config,
+            steps,
+            backend,
+            max_gaussians,
+            seed,
+            detector,
+            reuse_masks,
+            gt_masks,
+            force,
+            rig_id,
+            scan_id,
+            captured_at,
+        } => {
+            use wheat3dgs::pipeline::{self, cli};
+            let args = cli::ProcessArgs {
+                config,
+                steps,
+                backend,
+                max_gaussians,
+                seed,
+                detector,
+                reuse_masks,
+                gt_masks,
+                force,
+                rig_id,
+                scan_id,
+                captured_at,
+            };
+            let opts = cli::options_from_args(&args).map_err(|e| usage(e.to_string()))?;
+            let outcome = pipeline::process(&dataset, &out, &opts).map_err(|e| match e {
+                e @ pipeline::PipelineError::Options(_) => usage(e.to_string()),
+                e => anyhow::Error::new(e).context(format!("processing {}", dataset.display())),
+            })?;
+            for line in cli::outcome_lines(&outcome) {
+                println!("{line}");
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Run { config, mqtt } => daemon_cmd(wheat3dgs::daemon::cli_run(&config, mqtt)),
+        Command::Scan { config, plot, mqtt } => daemon_cmd(wheat3dgs::daemon::cli_scan(&config, plot, mqtt)),
+        Command::Demo { mqtt, out, steps } => {
+            daemon_cmd(wheat3dgs::daemon::demo::demo_blocking(wheat3dgs::daemon::demo::DemoOptions {
+                mqtt_url: mqtt,
+                out,
+                steps,
+            }))
+        }
         Command::Detect {
             dataset,
             detector,
@@ -203,12 +433,22 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             json,
         ),
         Command::Simulate { preset, out, seed } => simulate(&preset, &out, seed),
-        Command::Train { dataset, out, steps, backend, max_gaussians, seed, image_cache_mb } => {
-            train(&dataset, &out, steps, &backend, max_gaussians, seed, image_cache_mb)
+        Command::BenchSplat { gaussians, width, height, steps, device, no_cpu } => {
+            wheat3dgs::splat::bench::run_cli(&gaussians, width, height, steps, &device, !no_cpu)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Train { dataset, out, steps, backend, device, max_gaussians, seed, image_cache_mb } => {
+            train(&dataset, &out, steps, &backend, &device, max_gaussians, seed, image_cache_mb)
         }
         Command::Traits { heads_dir, out, plot, rows, seed } => traits(&heads_dir, &out, plot, rows, seed),
         Command::Eval { what: EvalCommand::Traits { pred, reference, match_by, tolerance_cm, json } } => {
             eval_traits(&pred, &reference, &match_by, tolerance_cm, json)
+        }
+        Command::Eval { what: EvalCommand::Masks { dataset, result, iou, json } } => {
+            eval_masks(&dataset, &result, iou, json)
+        }
+        Command::Segment { dataset, result, masks, criterion, threshold, background_bias, seed, json } => {
+            segment(&dataset, &result, &masks, &criterion, threshold, background_bias, seed, json)
         }
     }
 }
@@ -348,12 +588,15 @@ fn train(
     out: &std::path::Path,
     steps: u64,
     backend: &str,
+    device: &str,
     max_gaussians: Option<usize>,
     seed: u64,
     image_cache_mb: u64,
 ) -> anyhow::Result<ExitCode> {
     use wheat3dgs::splat::train::{self, BackendKind, TrainConfig, TrainProgress};
     let backend: BackendKind = backend.parse().map_err(|e: train::TrainError| usage(e.to_string()))?;
+    let device: wheat3dgs::splat::vulkan::DeviceSelector =
+        device.parse().map_err(|e| usage(format!("--device: {e}")))?;
     let config = TrainConfig {
         seed,
         max_gaussians,
@@ -362,7 +605,7 @@ fn train(
     };
     config.validate().map_err(|e| usage(e.to_string()))?;
     let mut progress = TrainProgress::new(steps);
-    let result = train::train(dataset, out, &config, backend, |s| progress.update(s));
+    let result = train::train_on(dataset, out, &config, backend, &device, |s| progress.update(s));
     progress.finish();
     let m = result.with_context(|| format!("training on {}", dataset.display()))?;
     let fmt = |v: Option<f32>, d: usize| v.map_or_else(|| "n/a".to_string(), |x| format!("{x:.d$}"));
@@ -461,6 +704,46 @@ fn detect(
     Ok(ExitCode::SUCCESS)
 }
 
+fn segment(
+    dataset: &Path,
+    result: &Path,
+    masks: &str,
+    criterion: &str,
+    threshold: Option<f64>,
+    background_bias: f32,
+    seed: u64,
+    json: bool,
+) -> anyhow::Result<ExitCode> {
+    use wheat3dgs::segment3d::{segment_result_dir, SegmentParams};
+    let params = SegmentParams::from_cli(masks, criterion, threshold, background_bias, seed)
+        .map_err(|e| usage(e.to_string()))?;
+    let seg = segment_result_dir(dataset, result, &params)
+        .with_context(|| format!("segmenting {} into {}", dataset.display(), result.display()))?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&seg.report())?);
+    } else {
+        seg.summary_lines(result).iter().for_each(|l| println!("{l}"));
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn eval_masks(dataset: &Path, result: &Path, iou: f64, json: bool) -> anyhow::Result<ExitCode> {
+    use wheat3dgs::segment3d::{evaluate_result_dir, EvalParams};
+    if !(iou > 0.0 && iou <= 1.0) {
+        return Err(usage(format!("--iou: expected 0 < iou <= 1, found {iou}")));
+    }
+    let params = EvalParams { iou_threshold: iou, ..Default::default() };
+    let report = evaluate_result_dir(dataset, result, &params).with_context(|| {
+        format!("evaluating the masks of {} against {}", result.display(), dataset.display())
+    })?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        report.summary_lines().iter().for_each(|l| println!("{l}"));
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
 fn check_config(file: &std::path::Path) -> anyhow::Result<ExitCode> {
     match Config::load(file) {
         Ok(cfg) => {
@@ -479,6 +762,15 @@ fn check_config(file: &std::path::Path) -> anyhow::Result<ExitCode> {
             }
             Ok(ExitCode::from(2))
         }
+    }
+}
+
+/// Maps a daemon result to the exit codes (config and usage errors: 2).
+fn daemon_cmd(r: Result<(), wheat3dgs::daemon::DaemonError>) -> anyhow::Result<ExitCode> {
+    match r {
+        Ok(()) => Ok(ExitCode::SUCCESS),
+        Err(e) if e.is_usage() => Err(usage(e.to_string())),
+        Err(e) => Err(e.into()),
     }
 }
 

@@ -9,7 +9,10 @@ use std::sync::OnceLock;
 
 use wheat3dgs::sim::Preset;
 use wheat3dgs::splat::loss::psnr;
-use wheat3dgs::splat::train::{images::to_f32, initial_gaussians, Backend, CpuBackend, TrainConfig, Trainer};
+use wheat3dgs::splat::train::{
+    images::to_f32, initial_gaussians, Backend, CpuBackend, TrainConfig, Trainer, VulkanBackend,
+};
+use wheat3dgs::splat::vulkan::{DeviceSelector, VulkanContext};
 use wheat3dgs::store::dataset::Dataset;
 
 /// The tiny dataset (seed 1), generated once per test run into cargo's temp folder for
@@ -58,6 +61,72 @@ fn training_on_tiny_lowers_the_loss_and_reaches_the_stated_held_out_psnr() {
         "held-out PSNR {mean_psnr:.2} dB (constant colour {constant:.2} dB), loss {first:.4} -> {last:.4}"
     );
     assert!(mean_psnr >= 25.0 && mean_psnr >= constant + 2.0, "PSNR {mean_psnr} (constant {constant})");
+}
+
+/// `false` (with a note) when `WHEAT_SKIP_VULKAN=1`, as in `tests/vulkan_kernels.rs`.
+fn vulkan_wanted() -> bool {
+    if std::env::var("WHEAT_SKIP_VULKAN").as_deref() == Ok("1") {
+        eprintln!("note: WHEAT_SKIP_VULKAN=1, skipping this Vulkan training test");
+        return false;
+    }
+    true
+}
+
+#[test]
+fn vulkan_training_on_tiny_lowers_the_loss_and_reaches_the_stated_held_out_psnr() {
+    // The CPU test's run (300 steps, seed 1) on the Vulkan backend (lavapipe in CI): the same
+    // thresholds. Measured on lavapipe: held-out PSNR 27.49 dB, loss 0.2311 -> 0.0816, 12 608
+    // Gaussians (CPU: 27.49 dB, 0.231 -> 0.082; they differ by float summation order only).
+    if !vulkan_wanted() {
+        return;
+    }
+    let cfg = TrainConfig { seed: 1, ..TrainConfig::for_steps(300) };
+    let ds = Dataset::open(tiny()).unwrap();
+    let init = initial_gaussians(&ds, &cfg).unwrap();
+    let ctx = VulkanContext::new(&DeviceSelector::Auto).expect("a Vulkan device (lavapipe) for this test");
+    let b = VulkanBackend::new(&ctx, init.gaussians, cfg.adam).unwrap();
+    let mut t = Trainer::new(ds, cfg.clone(), b).unwrap();
+    let mut losses = vec![];
+    t.run(|s| losses.push(s.loss)).unwrap();
+    let first = losses[..30].iter().sum::<f32>() / 30.0;
+    let last = t.recent_loss();
+    assert!(t.densify_totals().rounds == 2, "{:?}", t.densify_totals());
+    let evals = t.evaluate().unwrap();
+    let mean_psnr = evals.iter().map(|(q, _)| q.psnr).sum::<f32>() / evals.len() as f32;
+    eprintln!(
+        "vulkan: held-out PSNR {mean_psnr:.2} dB, loss {first:.4} -> {last:.4}, {} Gaussians",
+        t.backend().len()
+    );
+    assert!(last < 0.6 * first, "loss {first} -> {last}");
+    assert!(mean_psnr >= 25.0, "PSNR {mean_psnr}");
+}
+
+#[test]
+fn cli_trains_with_the_vulkan_backend() {
+    if !vulkan_wanted() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("vk");
+    let o = wheatd(&[
+        "train",
+        tiny().to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--steps",
+        "20",
+        "--backend",
+        "vulkan",
+        "--device",
+        "auto",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(m["backend"], "vulkan");
+    assert!(m["device"].as_str().is_some_and(|d| !d.is_empty()), "{m}");
+    assert!(m["peak_backend_bytes"].as_u64().unwrap() > 0 && m["psnr"].as_f64().unwrap() > 0.0);
+    assert!(out.join("gaussians.ply").exists());
 }
 
 #[test]
@@ -173,9 +242,14 @@ fn cli_errors_are_one_line_with_usage_errors_exiting_2() {
             "missing: a dataset needs a COLMAP model in sparse/0".into(),
         ),
         (
-            vec!["train", t, "--out", out, "--backend", "vulkan"],
+            vec!["train", t, "--out", out, "--backend", "metal"],
             2,
-            "unknown backend \"vulkan\": expected one of: cpu".into(),
+            "unknown backend \"metal\": expected one of: cpu, vulkan".into(),
+        ),
+        (
+            vec!["train", t, "--out", out, "--backend", "vulkan", "--device", "no-such-gpu-xyz"],
+            1,
+            "no Vulkan device matches --device \"no-such-gpu-xyz\"".into(),
         ),
         (vec!["train", t, "--out", out, "--steps", "0"], 2, "steps: expected at least 1, found 0".into()),
         (

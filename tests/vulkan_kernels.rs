@@ -819,3 +819,196 @@ fn bench_training_step_320x240() {
         assert!(last.loss.is_finite());
     }
 }
+
+#[test]
+fn densify_stats_match_cpu_add_view() {
+    use wheat3dgs::splat::train::DensifyStats;
+    use wheat3dgs::splat::vulkan::kernels::DeviceDensifyStats;
+    let Some(g) = gpu() else { return };
+    let mut rng = ChaCha8Rng::seed_from_u64(101);
+    let n = 3000;
+    let (w, h) = (96u32, 80u32);
+    // Start from non-zero statistics; a third of the Gaussians are invisible (radius 0).
+    let mut want = DensifyStats {
+        grad_accum: (0..n).map(|_| rng.gen_range(0.0..1e-2)).collect(),
+        denom: (0..n).map(|_| rng.gen_range(0..5)).collect(),
+        max_radii: (0..n).map(|_| rng.gen_range(0..30)).collect(),
+    };
+    let dev = DeviceDensifyStats::upload(&g.ctx, &want).unwrap();
+    for _view in 0..3 {
+        let v_means2d: Vec<f32> = (0..2 * n).map(|_| rng.gen_range(-1e-4..1e-4)).collect();
+        let radii: Vec<u32> = (0..n).map(|i| if i % 3 == 0 { 0 } else { rng.gen_range(1..60) }).collect();
+        let norms: Vec<f32> = {
+            let gg =
+                wheat3dgs::splat::model::GaussianGrads { means2d: v_means2d.clone(), ..Default::default() };
+            gg.viewspace_grad_norms(w, h)
+        };
+        want.add_view(&norms, &radii);
+        let dv = g.ctx.buffer_from("v_means2d", &v_means2d).unwrap();
+        let dr = g.ctx.buffer_from("radii", &radii).unwrap();
+        g.ctx.run(|r| g.k.densify_stats(r, &dv, &dr, w, h, &dev)).unwrap();
+    }
+    let got = dev.download(&g.ctx).unwrap();
+    // Counts exact; the norm sums 1e-6 relative (sqrt and the square may round differently).
+    assert_eq!(got.denom, want.denom);
+    assert_eq!(got.max_radii, want.max_radii);
+    assert_close("grad_accum", &got.grad_accum, &want.grad_accum, 1e-6, 1e-12);
+}
+
+/// A perturbed copy of `truth` (positions +-3 cm, SH DC +-0.5) and the target image of `truth`.
+fn perturbed_scene(seed: u64, n: usize, cam: &SplatCamera, opts: &RenderOptions) -> (Gaussians, Vec<f32>) {
+    let truth = random_scene(seed, n, 0.6, (-3.5, -2.5), 0.1);
+    let target = render::render(&truth, cam, opts).unwrap().raster.image;
+    let mut start = truth.clone();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed + 1);
+    for v in start.positions.iter_mut() {
+        *v += rng.gen_range(-0.03..0.03);
+    }
+    for v in start.sh.iter_mut().step_by(3) {
+        *v += rng.gen_range(-0.5..0.5);
+    }
+    (start, target)
+}
+
+#[test]
+fn vulkan_backend_step_matches_the_cpu_backend() {
+    use wheat3dgs::splat::train::{Backend, CpuBackend, VulkanBackend};
+    let Some(g) = gpu() else { return };
+    let (w, h) = (80u32, 64u32);
+    let cam = camera(w, h, 70.0, [0.6, -2.4, 1.2]);
+    let opts = RenderOptions { sh_degree: 1, ..Default::default() };
+    let (start, target) = perturbed_scene(111, 800, &cam, &opts);
+    let adam = AdamConfig::default();
+    let lr = LearningRates { position: 1e-3, ..Default::default() };
+    let mut cpu = CpuBackend::new(start.clone(), adam).unwrap();
+    let mut vk = VulkanBackend::new(&g.ctx, start.clone(), adam).unwrap();
+    assert_eq!((vk.name(), vk.len()), ("vulkan", 800));
+    // Gradients of the fused step without the update (a densification step) against the CPU.
+    let l_vk = vk.train_step(&cam, &opts, &target, LAMBDA_DSSIM, None).unwrap();
+    let f = render::render(&start, &cam, &opts).unwrap();
+    let l = loss::loss_and_grad(f.image(), &target, w, h, LAMBDA_DSSIM).unwrap();
+    let gw = render::backward(&start, &cam, &opts, &f, &l.grad).unwrap();
+    // Loss 1e-4 relative; gradients as the renderer test: 1e-3 relative + 1e-3 of each
+    // buffer's largest magnitude on all but 0.5 % of the values.
+    assert!((l_vk - l.loss).abs() <= 1e-4 * l.loss, "loss {l_vk} vs {}", l.loss);
+    let gg = vk.renderer().grads().unwrap();
+    for (name, a, b) in [
+        ("positions", &gg.positions, &gw.positions),
+        ("log_scales", &gg.log_scales, &gw.log_scales),
+        ("rotations", &gg.rotations, &gw.rotations),
+        ("opacity_logits", &gg.opacity_logits, &gw.opacity_logits),
+        ("sh", &gg.sh, &gw.sh),
+        ("means2d", &gg.means2d, &gw.means2d),
+    ] {
+        let scale = max_abs(b);
+        let bad =
+            a.iter().zip(b.iter()).filter(|(x, y)| (*x - *y).abs() > 1e-3 * y.abs() + 1e-3 * scale).count();
+        assert!(bad as f64 <= 5e-3 * b.len() as f64, "{name}: {bad} of {} outside tolerance", b.len());
+    }
+    // The statistics of that view: visibility identical on all but 0.5 %, norms as gradients.
+    let (sv, sc) = (vk.stats().unwrap().into_owned(), {
+        cpu.train_step(&cam, &opts, &target, LAMBDA_DSSIM, None).unwrap();
+        cpu.stats().unwrap().into_owned()
+    });
+    let flips = sv.denom.iter().zip(&sc.denom).filter(|(a, b)| a != b).count();
+    assert!(flips as f64 <= 5e-3 * 800.0, "{flips} visibility flips");
+    let scale = sc.grad_accum.iter().fold(0.0f32, |m, v| m.max(*v));
+    let bad = sv
+        .grad_accum
+        .iter()
+        .zip(&sc.grad_accum)
+        .filter(|(a, b)| (*a - *b).abs() > 1e-3 * b.abs() + 1e-3 * scale)
+        .count();
+    assert!(bad as f64 <= 5e-3 * 800.0, "grad_accum: {bad} outside tolerance");
+    // One full step each from the same start: the first Adam update moves every element with
+    // a clear gradient by ~lr in the gradient's direction, so where the CPU gradient exceeds
+    // 1 % of its buffer's largest, the updated parameters agree to 1e-3 lr + 1e-6 |p|.
+    let mut cpu = CpuBackend::new(start.clone(), adam).unwrap();
+    let mut vk = VulkanBackend::new(&g.ctx, start.clone(), adam).unwrap();
+    cpu.train_step(&cam, &opts, &target, LAMBDA_DSSIM, Some(&lr)).unwrap();
+    vk.train_step(&cam, &opts, &target, LAMBDA_DSSIM, Some(&lr)).unwrap();
+    let (pc, pv) = (cpu.gaussians().unwrap().into_owned(), vk.gaussians().unwrap().into_owned());
+    let mut moved = 0usize;
+    for (name, a, b, grad, rate) in [
+        ("positions", &pv.positions, &pc.positions, &gw.positions, lr.position),
+        ("log_scales", &pv.log_scales, &pc.log_scales, &gw.log_scales, lr.scaling),
+        ("rotations", &pv.rotations, &pc.rotations, &gw.rotations, lr.rotation),
+        ("opacity_logits", &pv.opacity_logits, &pc.opacity_logits, &gw.opacity_logits, lr.opacity),
+    ] {
+        let scale = max_abs(grad);
+        for i in 0..b.len() {
+            if grad[i].abs() > 1e-2 * scale && b[i].is_finite() {
+                moved += 1;
+                let tol = 1e-3 * rate + 1e-6 * b[i].abs();
+                assert!(
+                    (a[i] - b[i]).abs() <= tol,
+                    "{name}[{i}]: GPU {} vs CPU {} (start {})",
+                    a[i],
+                    b[i],
+                    grad[i]
+                );
+            }
+        }
+    }
+    assert!(moved > 500, "only {moved} elements had a clear gradient");
+    assert!(vk.step(&lr).is_err(), "a second step without gradients is refused");
+    assert!(vk.memory_bytes() > 0);
+}
+
+#[test]
+fn vulkan_backend_replace_and_opacity_reset_keep_the_optimiser_state() {
+    use wheat3dgs::splat::train::{Backend, VulkanBackend};
+    let Some(g) = gpu() else { return };
+    let (w, h) = (64u32, 48u32);
+    let cam = camera(w, h, 60.0, [0.6, -2.4, 1.2]);
+    let opts = RenderOptions::default();
+    let (start, target) = perturbed_scene(121, 500, &cam, &opts);
+    let lr = LearningRates::default();
+    let mut vk = VulkanBackend::new(&g.ctx, start, AdamConfig::default()).unwrap();
+    for _ in 0..3 {
+        vk.train_step(&cam, &opts, &target, LAMBDA_DSSIM, Some(&lr)).unwrap();
+    }
+    assert_eq!(vk.stats().unwrap().denom.iter().max(), Some(&3));
+    // Keep every other Gaussian, duplicate Gaussian 7 and add two new ones.
+    let old = vk.gaussians().unwrap().into_owned();
+    let mut sources: Vec<Option<u32>> = (0..500u32).step_by(2).map(Some).collect();
+    sources.extend([Some(7), None, None]);
+    let keep: Vec<u32> = sources.iter().map(|s| s.unwrap_or(0)).collect();
+    let model = old.gather(&keep);
+    let before: Vec<AdamState> = [ParamGroup::Positions, ParamGroup::Sh]
+        .iter()
+        .map(|&p| vk.renderer().adam_state(p).unwrap())
+        .collect();
+    vk.replace(model.clone(), &sources).unwrap();
+    assert_eq!(vk.len(), 253);
+    let bits = |g: &Gaussians| -> Vec<u32> {
+        [&g.positions, &g.log_scales, &g.rotations, &g.opacity_logits, &g.sh]
+            .iter()
+            .flat_map(|v| v.iter().map(|x| x.to_bits()))
+            .collect()
+    };
+    assert!(bits(&vk.gaussians().unwrap()) == bits(&model), "the replaced model is on the device");
+    for (k, (group, per)) in [(ParamGroup::Positions, 3usize), (ParamGroup::Sh, SH_STRIDE)].iter().enumerate()
+    {
+        let got = vk.renderer().adam_state(*group).unwrap();
+        assert_eq!(got, before[k].gather(&sources, *per), "{group:?} moments after replace");
+    }
+    assert!(vk.stats().unwrap().denom.iter().all(|&d| d == 0), "statistics restart at zero");
+    assert!(vk.replace(model.clone(), &sources[1..]).is_err());
+    let mut bad = sources.clone();
+    bad[0] = Some(253);
+    assert!(vk.replace(model.clone(), &bad).is_err(), "source past the old model");
+    // Training continues, then the opacity reset caps opacities at 0.01 as the CPU rule.
+    vk.train_step(&cam, &opts, &target, LAMBDA_DSSIM, Some(&lr)).unwrap();
+    let pre = vk.gaussians().unwrap().into_owned();
+    vk.reset_opacity(0.01).unwrap();
+    let post = vk.gaussians().unwrap().into_owned();
+    let cap = wheat3dgs::splat::model::inverse_sigmoid(0.01);
+    for (a, b) in post.opacity_logits.iter().zip(&pre.opacity_logits) {
+        let want = if wheat3dgs::splat::model::sigmoid(*b) > 0.01 { cap } else { *b };
+        assert_eq!(a.to_bits(), want.to_bits());
+    }
+    let st = vk.renderer().adam_state(ParamGroup::OpacityLogits).unwrap();
+    assert!(st.m.iter().chain(&st.v).all(|&x| x == 0.0), "opacity moments zeroed");
+    assert!(vk.renderer().adam_state(ParamGroup::Positions).unwrap().v.iter().any(|&v| v > 0.0));
+}

@@ -72,6 +72,9 @@ pub struct PublisherOptions {
     /// Valid `cmd/scan` commands waiting for the daemon (default 8); more are dropped with an
     /// event.
     pub command_capacity: usize,
+    /// `(username, password)` for the broker; `None`: anonymous. Never from the config file
+    /// (the daemon reads the password from a file or a systemd credential).
+    pub credentials: Option<(String, String)>,
 }
 
 impl PublisherOptions {
@@ -91,6 +94,7 @@ impl PublisherOptions {
             window: 8,
             shutdown_timeout: Duration::from_secs(5),
             command_capacity: 8,
+            credentials: None,
         };
         o.validate()?;
         Ok(o)
@@ -193,6 +197,9 @@ impl Publisher {
             .set_clean_session(true)
             .set_max_packet_size(MAX_INCOMING_PACKET, MAX_OUTGOING_PACKET)
             .set_last_will(LastWill::new(topics.status(), Status::Offline.as_str(), QoS::AtLeastOnce, true));
+        if let Some((user, password)) = &opts.credentials {
+            mo.set_credentials(user.clone(), password.clone());
+        }
         #[cfg(feature = "mqtt-tls")]
         if opts.broker.tls {
             mo.set_transport(rumqttc::Transport::tls_with_default_config());

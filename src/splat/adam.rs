@@ -97,7 +97,7 @@ impl AdamState {
 
     /// New state for a re-indexed buffer of `per` floats per item: item `j` takes the moments of
     /// old item `sources[j]`, or zeros for `None` (a new Gaussian). The step count is kept.
-    fn gather(&self, sources: &[Option<u32>], per: usize) -> Self {
+    pub fn gather(&self, sources: &[Option<u32>], per: usize) -> Self {
         let mut out = Self {
             m: Vec::with_capacity(sources.len() * per),
             v: Vec::with_capacity(sources.len() * per),

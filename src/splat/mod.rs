@@ -20,6 +20,7 @@
 //! schedule), [`sh`] (spherical harmonics), [`ply`] (the standard 3DGS PLY file).
 
 pub mod adam;
+pub mod bench;
 pub mod camera;
 pub mod loss;
 pub mod model;

@@ -24,6 +24,11 @@ pub enum BackendError {
     /// Operations called out of order (e.g. `backward` before any `render`).
     #[error("backend used out of order: {0}")]
     Order(&'static str),
+    #[error("loss: {0}")]
+    Loss(#[from] crate::splat::loss::LossError),
+    /// A failure of the Vulkan device or its kernels.
+    #[error("vulkan: {0}")]
+    Device(String),
 }
 
 /// Densification statistics accumulated by [`Backend::backward`] since the last
@@ -103,6 +108,33 @@ pub trait Backend {
 
     /// One Adam update with the gradients of the last `backward`, at learning rates `lr`.
     fn step(&mut self, lr: &LearningRates) -> Result<(), BackendError>;
+
+    /// One whole training step: render `cam`, the loss `(1 - λ) L1 + λ (1 - SSIM)` against
+    /// `target` (`[3 (y W + x) + c]`) and its gradient, backward (adding the view to the
+    /// statistics) and, with `lr = Some(..)`, one Adam update (`None`: a densification step,
+    /// where the model is replaced instead). Returns the loss; when it is not finite nothing
+    /// after the loss is done. The default runs [`render`](Backend::render), the CPU loss,
+    /// [`backward`](Backend::backward) and [`step`](Backend::step); a device backend fuses
+    /// them without moving images to the host.
+    fn train_step(
+        &mut self,
+        cam: &SplatCamera,
+        opts: &RenderOptions,
+        target: &[f32],
+        lambda_dssim: f32,
+        lr: Option<&LearningRates>,
+    ) -> Result<f32, BackendError> {
+        let image = self.render(cam, opts)?;
+        let out = crate::splat::loss::loss_and_grad(image, target, cam.width, cam.height, lambda_dssim)?;
+        if !out.loss.is_finite() {
+            return Ok(out.loss);
+        }
+        self.backward(&out.grad)?;
+        if let Some(lr) = lr {
+            self.step(lr)?;
+        }
+        Ok(out.loss)
+    }
 
     /// The current model (a download on a device backend).
     fn gaussians(&self) -> Result<Cow<'_, Gaussians>, BackendError>;

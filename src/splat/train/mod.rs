@@ -30,6 +30,7 @@ pub mod images;
 pub mod init;
 pub mod memory;
 pub mod progress;
+pub mod vulkan;
 
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
@@ -57,6 +58,7 @@ pub use densify::{densify_and_prune, DensifyOutcome};
 pub use images::ImageCache;
 pub use init::{initial_gaussians, InitSource, InitialModel};
 pub use progress::TrainProgress;
+pub use vulkan::VulkanBackend;
 
 /// Error of a training run; every message is one line.
 #[derive(Debug, thiserror::Error)]
@@ -87,6 +89,8 @@ pub enum TrainError {
     Diverged { step: u64, what: String },
     #[error("{0}")]
     Ply(#[from] PlyError),
+    #[error("vulkan: {0}")]
+    Vulkan(#[from] crate::splat::vulkan::VulkanError),
 }
 
 /// The compute backends `wheatd train --backend` accepts.
@@ -94,14 +98,18 @@ pub enum TrainError {
 pub enum BackendKind {
     /// [`CpuBackend`], the reference implementation.
     Cpu,
+    /// [`VulkanBackend`]: the whole step on a Vulkan device (falls back to the CPU with a
+    /// warning when no device exists).
+    Vulkan,
 }
 
 impl BackendKind {
-    pub const ALL: [BackendKind; 1] = [BackendKind::Cpu];
+    pub const ALL: [BackendKind; 2] = [BackendKind::Cpu, BackendKind::Vulkan];
 
     pub fn name(self) -> &'static str {
         match self {
             BackendKind::Cpu => "cpu",
+            BackendKind::Vulkan => "vulkan",
         }
     }
 }
@@ -113,7 +121,7 @@ impl FromStr for BackendKind {
         Self::ALL
             .into_iter()
             .find(|k| k.name() == s.trim().to_ascii_lowercase())
-            .ok_or_else(|| TrainError::UnknownBackend { found: s.to_string(), expected: "cpu" })
+            .ok_or_else(|| TrainError::UnknownBackend { found: s.to_string(), expected: "cpu, vulkan" })
     }
 }
 
@@ -347,20 +355,25 @@ impl<B: Backend> Trainer<B> {
         let target = self.target(view)?;
         let cam = self.cameras[view];
         let opts = RenderOptions { sh_degree, ..self.config.render };
-        let image = self.backend.render(&cam, &opts).map_err(at)?;
-        let out = loss::loss_and_grad(image, &target, cam.width, cam.height, self.config.lambda_dssim)
-            .map_err(|err| TrainError::Loss { step, err })?;
-        if !out.loss.is_finite() {
-            return Err(TrainError::Diverged {
-                step,
-                what: format!("the loss is {} (view {})", out.loss, self.dataset.views[view].name),
-            });
-        }
-        self.backend.backward(&out.grad).map_err(at)?;
         let d = self.config.densify;
         let densifying = step < d.until_step;
         let densify_now = densifying && step > d.from_step && step.is_multiple_of(d.interval);
         let reset_now = densifying && step.is_multiple_of(d.opacity_reset_interval);
+        // At densification steps the model is densified in place of the optimiser step (the
+        // reference's optimiser has no gradients for the new tensors then).
+        let loss = self
+            .backend
+            .train_step(&cam, &opts, &target, self.config.lambda_dssim, (!densify_now).then_some(&lr))
+            .map_err(|err| match err {
+                BackendError::Loss(err) => TrainError::Loss { step, err },
+                err => at(err),
+            })?;
+        if !loss.is_finite() {
+            return Err(TrainError::Diverged {
+                step,
+                what: format!("the loss is {} (view {})", loss, self.dataset.views[view].name),
+            });
+        }
         if step.is_multiple_of(d.interval) {
             self.check_parameters()?;
         }
@@ -393,14 +406,12 @@ impl<B: Backend> Trainer<B> {
             };
             self.totals.add(&counts);
             densified = Some(counts);
-        } else {
-            self.backend.step(&lr).map_err(at)?;
         }
         if reset_now {
             self.backend.reset_opacity(d.opacity_reset_value).map_err(at)?;
             self.totals.opacity_resets += 1;
         }
-        self.recent.push_back(out.loss);
+        self.recent.push_back(loss);
         if self.recent.len() > self.train_views.len() {
             self.recent.pop_front();
         }
@@ -408,7 +419,7 @@ impl<B: Backend> Trainer<B> {
         Ok(StepInfo {
             step,
             view,
-            loss: out.loss,
+            loss,
             sh_degree,
             gaussians: self.backend.len(),
             densified,
@@ -528,6 +539,8 @@ pub struct CacheReport {
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct TrainMetrics {
     pub backend: String,
+    /// The Vulkan device trained on (`null` for the CPU backend).
+    pub device: Option<String>,
     pub seed: u64,
     pub steps: u64,
     /// Mean PSNR (dB) and SSIM over the held-out views (`null` when there are none).
@@ -555,7 +568,10 @@ pub struct TrainMetrics {
 
 /// Trains on the dataset at `dataset_dir` and writes `gaussians.ply`, `metrics.json` and
 /// `renders/<view>.png` (held-out views) into `out_dir`. `on_step` sees every step (e.g. a
-/// [`TrainProgress`]).
+/// [`TrainProgress`]). The Vulkan backend runs on the device [`DeviceSelector::Auto`] picks;
+/// see [`train_on`].
+///
+/// [`DeviceSelector::Auto`]: crate::splat::vulkan::DeviceSelector::Auto
 pub fn train(
     dataset_dir: &Path,
     out_dir: &Path,
@@ -563,27 +579,62 @@ pub fn train(
     backend: BackendKind,
     on_step: impl FnMut(&StepInfo),
 ) -> Result<TrainMetrics, TrainError> {
+    let auto = crate::splat::vulkan::DeviceSelector::Auto;
+    train_on(dataset_dir, out_dir, config, backend, &auto, on_step)
+}
+
+/// [`train`] with the Vulkan device chosen by `device`. When the Vulkan backend is asked for
+/// but the machine has no Vulkan loader or no usable device (and `device` is `auto`), the run
+/// falls back to the CPU backend with a warning on stderr; a `device` that matches nothing is
+/// an error.
+pub fn train_on(
+    dataset_dir: &Path,
+    out_dir: &Path,
+    config: &TrainConfig,
+    backend: BackendKind,
+    device: &crate::splat::vulkan::DeviceSelector,
+    on_step: impl FnMut(&StepInfo),
+) -> Result<TrainMetrics, TrainError> {
+    use crate::splat::vulkan::{DeviceSelector, VulkanError};
     let start = Instant::now();
     config.validate()?;
     let ds = Dataset::open(dataset_dir)?;
     let init = initial_gaussians(&ds, config)?;
     let source = init.source;
+    let cpu = |ds: Dataset, g: Gaussians, on_step| {
+        let b = CpuBackend::new(g, config.adam).map_err(|err| TrainError::Backend { step: 0, err })?;
+        let trainer = Trainer::new(ds, config.clone(), b)?;
+        train_and_write(trainer, source, out_dir, start, None, on_step)
+    };
     match backend {
-        BackendKind::Cpu => {
-            let b = CpuBackend::new(init.gaussians, config.adam)
-                .map_err(|err| TrainError::Backend { step: 0, err })?;
-            let trainer = Trainer::new(ds, config.clone(), b)?;
-            train_and_write(trainer, source, out_dir, start, on_step)
-        }
+        BackendKind::Cpu => cpu(ds, init.gaussians, on_step),
+        BackendKind::Vulkan => match crate::splat::vulkan::VulkanContext::new(device) {
+            Ok(ctx) => {
+                let b = VulkanBackend::new(&ctx, init.gaussians, config.adam)
+                    .map_err(|err| TrainError::Backend { step: 0, err })?;
+                let name = b.device().name.clone();
+                let trainer = Trainer::new(ds, config.clone(), b)?;
+                train_and_write(trainer, source, out_dir, start, Some(&name), on_step)
+            }
+            Err(
+                e @ (VulkanError::Loader(_) | VulkanError::NoDevice | VulkanError::NoSuitableDevice { .. }),
+            ) if *device == DeviceSelector::Auto => {
+                eprintln!("warning: {e}; training with the CPU backend instead");
+                cpu(ds, init.gaussians, on_step)
+            }
+            Err(e) => Err(e.into()),
+        },
     }
 }
 
-/// Runs `trainer` to the end and writes the result folder (see [`train`]).
+/// Runs `trainer` to the end and writes the result folder (see [`train`]); `device` names
+/// the Vulkan device for `metrics.json`.
 pub fn train_and_write<B: Backend>(
     mut trainer: Trainer<B>,
     source: InitSource,
     out_dir: &Path,
     start: Instant,
+    device: Option<&str>,
     on_step: impl FnMut(&StepInfo),
 ) -> Result<TrainMetrics, TrainError> {
     let initial = trainer.backend().len();
@@ -616,6 +667,7 @@ pub fn train_and_write<B: Backend>(
     let cache = trainer.image_cache();
     let metrics = TrainMetrics {
         backend: trainer.backend().name().to_string(),
+        device: device.map(str::to_string),
         seed: c.seed,
         steps: trainer.steps_done(),
         psnr: mean(|q| q.psnr),

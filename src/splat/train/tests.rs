@@ -330,7 +330,7 @@ fn a_nan_parameter_is_caught_at_the_next_check_and_before_saving() {
     cfg.densify.interval = 1_000;
     let mut t = trainer(&ds, &cfg);
     t.backend_mut().model_mut().positions[0] = f32::INFINITY;
-    let e = train_and_write(t, InitSource::Points3d, out.path(), Instant::now(), |_| {}).unwrap_err();
+    let e = train_and_write(t, InitSource::Points3d, out.path(), Instant::now(), None, |_| {}).unwrap_err();
     assert_eq!(e.to_string(), "training diverged at step 30: parameter `positions` of Gaussian 0 is inf");
     assert!(!out.path().join("gaussians.ply").exists());
 }
@@ -349,11 +349,12 @@ fn backend_refuses_out_of_order_use() {
 }
 
 #[test]
-fn backend_kind_parses_only_cpu() {
+fn backend_kind_parses_cpu_and_vulkan_only() {
     assert_eq!("cpu".parse::<BackendKind>().unwrap(), BackendKind::Cpu);
     assert_eq!(" CPU ".parse::<BackendKind>().unwrap(), BackendKind::Cpu);
+    assert_eq!("Vulkan".parse::<BackendKind>().unwrap(), BackendKind::Vulkan);
     let e = "cuda".parse::<BackendKind>().unwrap_err().to_string();
-    assert_eq!(e, "unknown backend \"cuda\": expected one of: cpu");
+    assert_eq!(e, "unknown backend \"cuda\": expected one of: cpu, vulkan");
 }
 
 #[test]

@@ -239,9 +239,13 @@ impl InstanceHandle {
             why.push("VK_KHR_push_descriptor missing".into());
         }
         if !sub.1.contains(vk::ShaderStageFlags::COMPUTE)
-            || !sub.2.contains(vk::SubgroupFeatureFlags::BASIC | vk::SubgroupFeatureFlags::ARITHMETIC)
+            || !sub.2.contains(
+                vk::SubgroupFeatureFlags::BASIC
+                    | vk::SubgroupFeatureFlags::VOTE
+                    | vk::SubgroupFeatureFlags::ARITHMETIC,
+            )
         {
-            why.push("subgroup arithmetic in compute shaders required".into());
+            why.push("subgroup vote and arithmetic in compute shaders required".into());
         }
         if sub.0 < MIN_SUBGROUP_SIZE {
             why.push(format!("subgroup size {} below {MIN_SUBGROUP_SIZE}", sub.0));
@@ -297,6 +301,9 @@ pub(crate) struct Inner {
     timestamps: bool,
     /// Serialises [`VulkanContext::run`] (one command buffer per context).
     run_lock: Mutex<()>,
+    /// Bytes of live buffers, and the most there ever were.
+    live_bytes: std::sync::atomic::AtomicU64,
+    peak_bytes: std::sync::atomic::AtomicU64,
     instance: ManuallyDrop<InstanceHandle>,
 }
 
@@ -423,6 +430,8 @@ impl VulkanContext {
             timestamp_period_ns: props.limits.timestamp_period,
             timestamps,
             run_lock: Mutex::new(()),
+            live_bytes: Default::default(),
+            peak_bytes: Default::default(),
             instance: ManuallyDrop::new(inst),
         };
         Ok(Self { inner: Arc::new(inner), info })
@@ -437,6 +446,16 @@ impl VulkanContext {
     /// wall-clock time of the whole run).
     pub fn has_timestamps(&self) -> bool {
         self.inner.timestamps
+    }
+
+    /// Bytes of the buffers alive now (device-local and staging).
+    pub fn allocated_bytes(&self) -> u64 {
+        self.inner.live_bytes.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// The largest [`Self::allocated_bytes`] since the context was opened.
+    pub fn peak_allocated_bytes(&self) -> u64 {
+        self.inner.peak_bytes.load(std::sync::atomic::Ordering::Relaxed)
     }
 
     /// A device-local buffer of at least `bytes` bytes (rounded up to 16; contents undefined).
@@ -643,6 +662,11 @@ impl GpuBuffer {
         let bound = unsafe { d.bind_buffer_memory(buffer, allocation.memory(), allocation.offset()) };
         let out =
             Self { inner: inner.clone(), buffer, allocation: Some(allocation), size, name: name.to_string() };
+        {
+            use std::sync::atomic::Ordering::Relaxed;
+            let live = inner.live_bytes.fetch_add(size, Relaxed) + size;
+            inner.peak_bytes.fetch_max(live, Relaxed);
+        }
         bound.map_err(vk_err("vkBindBufferMemory"))?;
         Ok(out)
     }
@@ -693,6 +717,7 @@ impl GpuBuffer {
 
 impl Drop for GpuBuffer {
     fn drop(&mut self) {
+        self.inner.live_bytes.fetch_sub(self.size, std::sync::atomic::Ordering::Relaxed);
         if let Some(a) = self.allocation.take() {
             if let Ok(mut alloc) = self.inner.allocator.lock() {
                 let _ = alloc.free(a);

@@ -8,11 +8,12 @@
 //! | `intersect_count`, `scan_*`, `intersect_emit` | [`tiles::count_tiles`], [`tiles::exclusive_scan`], [`tiles::emit_intersections`] | one per Gaussian; scan 1024 per workgroup |
 //! | `sort_count`, `scan_*`, `sort_scatter` | [`tiles::radix_sort_pairs`] | 4-bit LSD passes, 2048 keys per workgroup |
 //! | `tile_ranges` | [`tiles::tile_ranges`] (+ gather of sorted Gaussian ids) | one per intersection |
-//! | `rasterize` | [`raster::rasterize`] | one workgroup (16x16) per tile |
-//! | `rasterize_backward`, `isect_reduce` | [`raster::rasterize_backward`] | one workgroup per tile; one thread per Gaussian |
+//! | `rasterize` | [`raster::rasterize`] | one workgroup of 64 per 16x16 tile, four pixels per invocation |
+//! | `rasterize_backward`, `isect_reduce` | [`raster::rasterize_backward`] | one workgroup of 64 per tile, four pixels per invocation; one thread per Gaussian |
 //! | `project_backward` | [`project::project_backward`] | one per Gaussian |
-//! | `ssim_*` | [`loss::loss_and_grad`] | 16x16 pixels per workgroup |
+//! | `ssim_*` | [`loss::loss_and_grad`] | one workgroup of 64 per 16x16 tile and channel, four pixels per invocation |
 //! | `adam` | [`adam::AdamState::update`] | one per element |
+//! | `densify_stats` | [`DensifyStats::add_view`] | one per Gaussian |
 //!
 //! Keys live on the device as `vec2<u32>` (depth bits, tile), which is the little-endian layout
 //! of the CPU's `u64` keys `(tile << 32) | depth bits`. The sort's value is the intersection's
@@ -31,6 +32,7 @@
 //! [`project::project_backward`]: crate::splat::project::project_backward
 //! [`loss::loss_and_grad`]: crate::splat::loss::loss_and_grad
 //! [`adam::AdamState::update`]: crate::splat::adam::AdamState::update
+//! [`DensifyStats::add_view`]: crate::splat::train::DensifyStats::add_view
 
 use super::context::{grid_1d, GpuBuffer, Kernel, Recorder, VulkanContext};
 use super::{shaders, VulkanError};
@@ -153,6 +155,7 @@ pub struct Kernels {
     ssim_backward: Kernel,
     loss_finalize: Kernel,
     adam: Kernel,
+    densify_stats: Kernel,
 }
 
 impl Kernels {
@@ -177,6 +180,7 @@ impl Kernels {
             ssim_backward: ctx.kernel("ssim_backward", shaders::SSIM_BACKWARD, 6, 80)?,
             loss_finalize: ctx.kernel("loss_finalize", shaders::LOSS_FINALIZE, 2, 80)?,
             adam: ctx.kernel("adam", shaders::ADAM, 4, 48)?,
+            densify_stats: ctx.kernel("densify_stats", shaders::DENSIFY_STATS, 5, 16)?,
         })
     }
 
@@ -498,6 +502,65 @@ impl Kernels {
             .f(bc2_sqrt)
             .done();
         r.dispatch(&self.adam, &bufs, &push, groups(n, 256));
+    }
+}
+
+impl Kernels {
+    /// Adds one view to the densification statistics
+    /// ([`crate::splat::train::DensifyStats::add_view`] of
+    /// [`GaussianGrads::viewspace_grad_norms`]): `v_means2d` are the gradients of the view's
+    /// 2D means (`grads.means2d`), `radii` its projected radii, `width x height` its size.
+    pub fn densify_stats(
+        &self,
+        r: &mut Recorder<'_>,
+        v_means2d: &GpuBuffer,
+        radii: &GpuBuffer,
+        width: u32,
+        height: u32,
+        stats: &DeviceDensifyStats,
+    ) {
+        let push = Push::default().u(stats.n as u32).f(0.5 * width as f32).f(0.5 * height as f32).done();
+        let b = [v_means2d, radii, &stats.grad_accum, &stats.denom, &stats.max_radii];
+        r.dispatch(&self.densify_stats, &b, &push, groups(stats.n, 256));
+    }
+}
+
+/// [`crate::splat::train::DensifyStats`] on the device.
+#[derive(Debug)]
+pub struct DeviceDensifyStats {
+    pub grad_accum: GpuBuffer,
+    pub denom: GpuBuffer,
+    pub max_radii: GpuBuffer,
+    pub n: usize,
+}
+
+impl DeviceDensifyStats {
+    /// Zeroed statistics for `n` Gaussians.
+    pub fn zeros(ctx: &VulkanContext, n: usize) -> Result<Self, VulkanError> {
+        let z = vec![0u32; n.max(1)];
+        Ok(Self {
+            grad_accum: ctx.buffer_from("densify grad_accum", &z)?,
+            denom: ctx.buffer_from("densify denom", &z)?,
+            max_radii: ctx.buffer_from("densify max_radii", &z)?,
+            n,
+        })
+    }
+
+    /// Uploads `s` (for tests and for restoring statistics).
+    pub fn upload(ctx: &VulkanContext, s: &crate::splat::train::DensifyStats) -> Result<Self, VulkanError> {
+        let d = Self::zeros(ctx, s.len())?;
+        ctx.upload(&d.grad_accum, &s.grad_accum)?;
+        ctx.upload(&d.denom, &s.denom)?;
+        ctx.upload(&d.max_radii, &s.max_radii)?;
+        Ok(d)
+    }
+
+    pub fn download(&self, ctx: &VulkanContext) -> Result<crate::splat::train::DensifyStats, VulkanError> {
+        Ok(crate::splat::train::DensifyStats {
+            grad_accum: ctx.download(&self.grad_accum, self.n)?,
+            denom: ctx.download(&self.denom, self.n)?,
+            max_radii: ctx.download(&self.max_radii, self.n)?,
+        })
     }
 }
 

@@ -20,10 +20,20 @@
 //!   fall back from) and gradients are deterministic run to run. The only atomics are integer
 //!   ones on shared memory (sort histograms, the rasterizer's early-stop and max-`n_contrib`
 //!   counters).
+//! * **Several pixels per invocation.** The rasterizer, its backward pass and the SSIM passes
+//!   run 64 invocations per 16x16 tile, each owning four pixels (one column, rows `4k`) in
+//!   vec4s: one Gaussian is evaluated for four pixels with vector math, the backward pass sums
+//!   the four pixels' gradient terms in registers and skips the subgroup reduction
+//!   (`subgroupAny`) when none of a subgroup's pixels is hit. On lavapipe this made the raster
+//!   backward ~3x and the forward ~2x faster than one pixel per invocation.
 //! * Fused passes where it pays: tile ranges + sorted-id gather, L1 + SSIM + gradient in two
 //!   tiled passes, the whole step in one command buffer after the 4-byte intersection count.
+//! * Densification statistics (`densify_stats`: view-space gradient norm sums, visible-view
+//!   counts, max radii) accumulate on the device in every backward pass and are read back only
+//!   at densification steps.
 //! * Limits: at most `max_storage_buffer_range / 36` intersections per view (3.7 M on lavapipe;
-//!   a clear [`VulkanError::BufferTooLarge`] beyond), subgroups of at least 8.
+//!   a clear [`VulkanError::BufferTooLarge`] beyond), subgroups of at least 8 with
+//!   basic, vote and arithmetic operations.
 //!
 //! The loader is opened at run time (`ash`'s `loaded` feature): without `libvulkan` or without
 //! a usable device, [`VulkanContext::new`] returns a [`VulkanError`] saying what to install, so

@@ -10,8 +10,8 @@
 
 use super::context::{GpuBuffer, RunTimings, VulkanContext};
 use super::kernels::{
-    DeviceGaussianGrads, DeviceGaussians, DeviceIntersections, DeviceProjected, DeviceProjectedGrads,
-    DeviceRaster, Kernels, LossScratch, ISECT_GRAD_STRIDE,
+    DeviceDensifyStats, DeviceGaussianGrads, DeviceGaussians, DeviceIntersections, DeviceProjected,
+    DeviceProjectedGrads, DeviceRaster, Kernels, LossScratch, ISECT_GRAD_STRIDE,
 };
 use super::VulkanError;
 use crate::splat::adam::{AdamConfig, AdamState, GaussianAdam, LearningRates, ParamGroup};
@@ -86,7 +86,8 @@ pub struct StepStats {
     pub intersections: usize,
     /// GPU time per stage of the main submission (labels: `emit`, `sort`, `ranges`,
     /// `rasterize`, `ssim_forward`, `ssim_backward`, `loss_finalize`, `isect_zero`,
-    /// `raster_backward`, `isect_reduce`, `project_backward`, `adam`) and its wall time.
+    /// `raster_backward`, `isect_reduce`, `project_backward`, `densify_stats`, `adam`) and its
+    /// wall time.
     pub timings: RunTimings,
 }
 
@@ -101,6 +102,7 @@ pub struct VulkanRenderer {
     pgrads: DeviceProjectedGrads,
     grads: DeviceGaussianGrads,
     adam: DeviceAdam,
+    stats: DeviceDensifyStats,
     image: Option<ImageBuffers>,
     fwd: Option<ForwardState>,
 }
@@ -118,6 +120,7 @@ impl VulkanRenderer {
             pgrads: DeviceProjectedGrads::new(ctx, n)?,
             grads: DeviceGaussianGrads::new(ctx, n)?,
             adam: DeviceAdam::zeros(ctx, n)?,
+            stats: DeviceDensifyStats::zeros(ctx, n)?,
             image: None,
             fwd: None,
             k,
@@ -153,7 +156,93 @@ impl VulkanRenderer {
         self.pgrads = DeviceProjectedGrads::new(&ctx, n)?;
         self.grads = DeviceGaussianGrads::new(&ctx, n)?;
         self.adam = DeviceAdam::zeros(&ctx, n)?;
+        self.stats = DeviceDensifyStats::zeros(&ctx, n)?;
         Ok(())
+    }
+
+    /// Replaces the model after densification or pruning, keeping the optimiser state:
+    /// new Gaussian `j` takes the Adam moments of old Gaussian `sources[j]` (zeros for `None`),
+    /// as [`GaussianAdam::gather`]; the step count is kept and the densification statistics
+    /// restart at zero. Reads the moments back and uploads them again (densification steps
+    /// only). Every index must be below [`Self::len`].
+    pub fn replace_model(&mut self, g: &Gaussians, sources: &[Option<u32>]) -> Result<(), VulkanError> {
+        if sources.len() != g.len() {
+            return Err(RenderError::Length {
+                what: "densify sources",
+                expected: g.len(),
+                found: sources.len(),
+            }
+            .into());
+        }
+        if let Some(bad) = sources.iter().flatten().find(|&&s| s as usize >= self.model.n) {
+            return Err(RenderError::Length {
+                what: "densify source index (old Gaussians)",
+                expected: self.model.n,
+                found: *bad as usize + 1,
+            }
+            .into());
+        }
+        let mut gathered = Vec::with_capacity(GROUPS.len());
+        for group in GROUPS {
+            let st = self.adam_state(group)?;
+            let per = group_len(group, 1);
+            gathered.push(st.gather(sources, per));
+        }
+        let step = self.adam.step;
+        self.set_model(g)?;
+        let ctx = self.k.context().clone();
+        for (st, (m, v)) in gathered.iter().zip(&self.adam.moments) {
+            ctx.upload(m, &st.m)?;
+            ctx.upload(v, &st.v)?;
+        }
+        self.adam.step = step;
+        self.reset_densify_stats()
+    }
+
+    /// The reference's opacity reset on the device model (as the CPU backend's): every
+    /// opacity above `max_opacity` becomes `max_opacity`, and the opacity group's moments are
+    /// zeroed. Moves the opacity logits (4 bytes per Gaussian) through the host.
+    pub fn reset_opacity(&mut self, max_opacity: f32) -> Result<(), VulkanError> {
+        let ctx = self.k.context().clone();
+        let n = self.model.n;
+        let cap = crate::splat::model::inverse_sigmoid(max_opacity);
+        let mut logits: Vec<f32> = ctx.download(&self.model.opacity_logits, n)?;
+        for l in &mut logits {
+            if crate::splat::model::sigmoid(*l) > max_opacity {
+                *l = cap;
+            }
+        }
+        ctx.upload(&self.model.opacity_logits, &logits)?;
+        let i = GROUPS.iter().position(|g| *g == ParamGroup::OpacityLogits).unwrap_or(3);
+        let (m, v) = &self.adam.moments[i];
+        ctx.run(|r| {
+            r.fill(m, 0);
+            r.fill(v, 0);
+        })?;
+        self.fwd = None;
+        Ok(())
+    }
+
+    /// Densification statistics accumulated on the device by every backward pass since the
+    /// last [`Self::reset_densify_stats`] or model change (a download).
+    pub fn densify_stats(&self) -> Result<crate::splat::train::DensifyStats, VulkanError> {
+        self.stats.download(self.k.context())
+    }
+
+    /// Zeroes the densification statistics.
+    pub fn reset_densify_stats(&mut self) -> Result<(), VulkanError> {
+        let s = &self.stats;
+        self.k.context().run(|r| {
+            r.fill(&s.grad_accum, 0);
+            r.fill(&s.denom, 0);
+            r.fill(&s.max_radii, 0);
+        })?;
+        Ok(())
+    }
+
+    /// Step count of the device optimiser (updates applied so far).
+    pub fn adam_steps(&self) -> u64 {
+        self.adam.step
     }
 
     /// Downloads the model.
@@ -328,6 +417,9 @@ impl VulkanRenderer {
         );
         self.k.project_backward(r, &self.model, &f.cam, &f.opts, &self.pgrads, &self.grads);
         r.mark("project_backward");
+        let (w, h) = (f.cam.width, f.cam.height);
+        self.k.densify_stats(r, &self.grads.means2d, &self.proj.radii, w, h, &self.stats);
+        r.mark("densify_stats");
     }
 
     /// Parameter gradients of the last backward pass.
@@ -387,7 +479,8 @@ impl VulkanRenderer {
     }
 
     /// One training step on the device: forward pass of `cam`, loss against `target`
-    /// (uploaded), backward pass, Adam update. Reads back 4 bytes mid-step and 12 at the end.
+    /// (uploaded), backward pass (which adds the view to the densification statistics), Adam
+    /// update. Reads back 4 bytes mid-step and 12 at the end.
     pub fn train_step(
         &mut self,
         cam: &SplatCamera,
@@ -397,12 +490,28 @@ impl VulkanRenderer {
         cfg: &AdamConfig,
         lr: &LearningRates,
     ) -> Result<StepStats, VulkanError> {
+        self.fused_step(cam, opts, target, lambda_dssim, Some((cfg, lr)))
+    }
+
+    /// [`Self::train_step`] with the Adam update optional: with `adam = None` (a densification
+    /// step, where the reference edits the model instead) the gradients and statistics are
+    /// left on the device and the forward state stays valid.
+    pub fn fused_step(
+        &mut self,
+        cam: &SplatCamera,
+        opts: &RenderOptions,
+        target: &[f32],
+        lambda_dssim: f32,
+        adam: Option<(&AdamConfig, &LearningRates)>,
+    ) -> Result<StepStats, VulkanError> {
         let (grid, m) = self.forward_prepare(cam, opts)?;
         let img = self.image.as_ref().ok_or_else(|| VulkanError::Memory("image buffers missing".into()))?;
         check_target(target, img)?;
         let ctx = self.k.context().clone();
         ctx.upload(&img.target, target)?;
-        self.adam.step += 1;
+        if adam.is_some() {
+            self.adam.step += 1;
+        }
         let mut in_b = false;
         let timings = ctx.run(|r| {
             r.mark("start");
@@ -410,13 +519,23 @@ impl VulkanRenderer {
             self.k.loss(r, &img.raster.image, &img.target, &grid, lambda_dssim, &img.loss, &img.v_image);
             let f = ForwardState { cam: *cam, opts: *opts, intersections: m, sorted_in_b: in_b };
             self.record_backward(r, &f, img);
-            self.record_adam(r, cfg, lr);
+            if let Some((cfg, lr)) = adam {
+                self.record_adam(r, cfg, lr);
+            }
         })?;
         let v: Vec<f32> = ctx.download(&img.loss.result, 3)?;
-        // The forward state no longer matches the (updated) model: no backward without a new
-        // forward pass.
-        self.fwd = None;
+        // After an update the forward state no longer matches the model: no backward without a
+        // new forward pass.
+        self.fwd = match adam {
+            Some(_) => None,
+            None => Some(ForwardState { cam: *cam, opts: *opts, intersections: m, sorted_in_b: in_b }),
+        };
         Ok(StepStats { loss: v[0], l1: v[1], ssim: v[2], intersections: m, timings })
+    }
+
+    /// Bytes of device memory allocated now (all buffers of the context).
+    pub fn device_bytes(&self) -> u64 {
+        self.k.context().allocated_bytes()
     }
 }
 

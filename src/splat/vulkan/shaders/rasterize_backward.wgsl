@@ -1,10 +1,13 @@
-// Stage 6a (raster::rasterize_backward), per-tile part: one workgroup per tile, one invocation
-// per pixel, walking the tile's Gaussians back to front in batches of 16 from the largest
-// n_contrib of the tile. Each pixel's 9 gradient terms per Gaussian are summed over the
-// workgroup (subgroupAdd, then the subgroups' partials in shared memory, in subgroup order) and
-// written once per intersection at its emission slot: no atomics, deterministic. The
-// per-Gaussian sum over tiles is `isect_reduce`. `isect_grads` must be zeroed first (slots past
-// a tile's largest n_contrib are not written).
+// Stage 6a (raster::rasterize_backward), per-tile part: one workgroup of 64 invocations per
+// 16x16 tile; invocation `li` owns the four pixels (x = li % 16, y = li / 16 + 4k, k = 0..3) and
+// keeps their state in vec4s, so one Gaussian is evaluated for four pixels with vector math
+// and its nine gradient terms are summed over the four in registers before any cross-lane work.
+// Gaussians are walked back to front in batches of 64 from the tile's largest n_contrib. Per
+// Gaussian a subgroup that hits none of its pixels records zeros (no reduction); otherwise
+// the terms are summed over the subgroup (subgroupAdd), and the subgroups' partials are summed
+// in shared memory in subgroup order and written once per intersection at its emission slot:
+// no atomics, deterministic. The per-Gaussian sum over tiles is `isect_reduce`. `isect_grads`
+// must be zeroed first (slots past a tile's largest n_contrib are not written).
 #include "common/util.wgsl"
 #include "common/raster_params.wgsl"
 
@@ -21,8 +24,10 @@
 // [slot * 9 + c]: mean2d (2), conic (3), colour (3), opacity (1).
 @group(0) @binding(10) var<storage, read_write> isect_grads: array<f32>;
 
-const B: u32 = 16u;
-const MAX_SG: u32 = 32u;
+const WG: u32 = 64u;
+const B: u32 = 64u;
+// Subgroups per workgroup at the smallest supported subgroup size (8).
+const MAX_SG: u32 = 8u;
 
 var<workgroup> s_mean_op: array<vec4<f32>, B>;
 var<workgroup> s_conic: array<vec4<f32>, B>;
@@ -30,7 +35,11 @@ var<workgroup> s_color: array<vec4<f32>, B>;
 var<workgroup> s_part: array<f32, 4608>; // B * 9 * MAX_SG
 var<workgroup> s_max: atomic<u32>;
 
-@compute @workgroup_size(256)
+fn hsum(v: vec4<f32>) -> f32 {
+    return (v.x + v.y) + (v.z + v.w);
+}
+
+@compute @workgroup_size(64)
 fn main(
     @builtin(workgroup_id) wg: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
@@ -46,33 +55,44 @@ fn main(
     let tx = tile % pc.tiles_x;
     let ty = tile / pc.tiles_x;
     let px = tx * TILE + li % TILE;
-    let py = ty * TILE + li / TILE;
-    let inside = px < pc.width && py < pc.height;
+    let py0 = ty * TILE + li / TILE;
     let fx = f32(px) + 0.5;
-    let fy = f32(py) + 0.5;
+    let fy = vec4<f32>(f32(py0), f32(py0 + 4u), f32(py0 + 8u), f32(py0 + 12u)) + 0.5;
     let start = ranges[2u * tile];
-    var nc = 0u;
-    var t_final = 0.0;
-    var vp = vec3<f32>(0.0);
-    if inside {
-        let pix = py * pc.width + px;
-        nc = n_contrib[pix];
-        t_final = final_t[pix];
-        vp = vec3<f32>(v_image[3u * pix], v_image[3u * pix + 1u], v_image[3u * pix + 2u]);
+    var nc = vec4<u32>(0u);
+    var t_final = vec4<f32>(0.0);
+    var vr = vec4<f32>(0.0);
+    var vg = vec4<f32>(0.0);
+    var vb = vec4<f32>(0.0);
+    for (var k = 0u; k < 4u; k++) {
+        let py = py0 + 4u * k;
+        if px < pc.width && py < pc.height {
+            let pix = py * pc.width + px;
+            nc[k] = n_contrib[pix];
+            t_final[k] = final_t[pix];
+            vr[k] = v_image[3u * pix];
+            vg[k] = v_image[3u * pix + 1u];
+            vb[k] = v_image[3u * pix + 2u];
+        }
     }
-    let bg_dot = pc.background.x * vp.x + pc.background.y * vp.y + pc.background.z * vp.z;
+    let bg_dot = pc.background.x * vr + pc.background.y * vg + pc.background.z * vb;
     if li == 0u {
         atomicStore(&s_max, 0u);
     }
     workgroupBarrier();
-    atomicMax(&s_max, nc);
+    atomicMax(&s_max, max(max(nc.x, nc.y), max(nc.z, nc.w)));
     workgroupBarrier();
     let max_nc = atomicLoad(&s_max);
 
+    let zero = vec4<f32>(0.0);
     var tr = t_final;
-    var accum = vec3<f32>(0.0);
-    var last_alpha = 0.0;
-    var last_color = vec3<f32>(0.0);
+    var acc_r = zero;
+    var acc_g = zero;
+    var acc_b = zero;
+    var last_alpha = zero;
+    var last_r = zero;
+    var last_g = zero;
+    var last_b = zero;
     var b_end = max_nc;
     while b_end > 0u {
         var b_start = 0u;
@@ -91,65 +111,64 @@ fn main(
         for (var jj = cnt; jj > 0u; jj--) {
             let local = jj - 1u;
             let j = b_start + local;
-            // (v_mean.x, v_mean.y, v_conic.a, v_conic.b), (v_conic.c, v_color), v_opacity
-            var ga = vec4<f32>(0.0);
-            var gb = vec4<f32>(0.0);
-            var gc = 0.0;
-            if j < nc {
-                let mo = s_mean_op[local];
-                let co = s_conic[local];
-                let dx = mo.x - fx;
-                let dy = mo.y - fy;
-                let power = -0.5 * (co.x * dx * dx + co.z * dy * dy) - co.y * dx * dy;
-                let g = exp(power);
-                let raw = mo.z * g;
-                let alpha = min(raw, pc.alpha_max);
-                if power <= 0.0 && alpha >= pc.alpha_min {
-                    tr = tr / (1.0 - alpha);
-                    let wgt = alpha * tr;
-                    let col = s_color[local].xyz;
-                    gb = vec4<f32>(0.0, wgt * vp.x, wgt * vp.y, wgt * vp.z);
-                    accum = last_alpha * last_color + (1.0 - last_alpha) * accum;
-                    var v_alpha = (col.x - accum.x) * vp.x;
-                    v_alpha += (col.y - accum.y) * vp.y;
-                    v_alpha += (col.z - accum.z) * vp.z;
-                    v_alpha *= tr;
-                    v_alpha += -t_final / (1.0 - alpha) * bg_dot;
-                    last_alpha = alpha;
-                    last_color = col;
-                    if raw < pc.alpha_max {
-                        gc = g * v_alpha;
-                        let v_power = mo.z * g * v_alpha;
-                        ga = vec4<f32>(
-                            -v_power * (co.x * dx + co.y * dy),
-                            -v_power * (co.z * dy + co.y * dx),
-                            -0.5 * v_power * dx * dx,
-                            -v_power * dx * dy,
-                        );
-                        gb.x = -0.5 * v_power * dy * dy;
-                    }
+            let mo = s_mean_op[local];
+            let co = s_conic[local];
+            let col = s_color[local];
+            let dx = mo.x - fx;
+            let dy = vec4<f32>(mo.y) - fy;
+            let power = -0.5 * (co.x * dx * dx + co.z * dy * dy) - co.y * dx * dy;
+            let g = exp(power);
+            let raw = mo.z * g;
+            let alpha = min(raw, vec4<f32>(pc.alpha_max));
+            let valid = (vec4<u32>(j) < nc) & (power <= zero) & (alpha >= vec4<f32>(pc.alpha_min));
+            let base = local * 9u * MAX_SG + sg_id;
+            if subgroupAny(any(valid)) {
+                let inv = 1.0 / (1.0 - alpha);
+                tr = select(tr, tr * inv, valid);
+                let wgt = select(zero, alpha * tr, valid);
+                acc_r = select(acc_r, last_alpha * last_r + (1.0 - last_alpha) * acc_r, valid);
+                acc_g = select(acc_g, last_alpha * last_g + (1.0 - last_alpha) * acc_g, valid);
+                acc_b = select(acc_b, last_alpha * last_b + (1.0 - last_alpha) * acc_b, valid);
+                var v_alpha = (col.x - acc_r) * vr + (col.y - acc_g) * vg + (col.z - acc_b) * vb;
+                v_alpha = v_alpha * tr - t_final * inv * bg_dot;
+                last_alpha = select(last_alpha, alpha, valid);
+                last_r = select(last_r, vec4<f32>(col.x), valid);
+                last_g = select(last_g, vec4<f32>(col.y), valid);
+                last_b = select(last_b, vec4<f32>(col.z), valid);
+                let full = valid & (raw < vec4<f32>(pc.alpha_max));
+                let vop = select(zero, g * v_alpha, full);
+                let vpow = mo.z * vop;
+                let ga = -vec4<f32>(
+                    hsum(vpow * (co.x * dx + co.y * dy)),
+                    hsum(vpow * (co.z * dy + co.y * dx)),
+                    0.5 * dx * dx * hsum(vpow),
+                    dx * hsum(vpow * dy),
+                );
+                let gb = vec4<f32>(-0.5 * hsum(vpow * dy * dy), hsum(wgt * vr), hsum(wgt * vg), hsum(wgt * vb));
+                let sa = subgroupAdd(ga);
+                let sb = subgroupAdd(gb);
+                let sc = subgroupAdd(hsum(vop));
+                if sg_lane == 0u {
+                    s_part[base] = sa.x;
+                    s_part[base + MAX_SG] = sa.y;
+                    s_part[base + 2u * MAX_SG] = sa.z;
+                    s_part[base + 3u * MAX_SG] = sa.w;
+                    s_part[base + 4u * MAX_SG] = sb.x;
+                    s_part[base + 5u * MAX_SG] = sb.y;
+                    s_part[base + 6u * MAX_SG] = sb.z;
+                    s_part[base + 7u * MAX_SG] = sb.w;
+                    s_part[base + 8u * MAX_SG] = sc;
                 }
-            }
-            let sa = subgroupAdd(ga);
-            let sb = subgroupAdd(gb);
-            let sc = subgroupAdd(gc);
-            if sg_lane == 0u {
-                let base = local * 9u * MAX_SG + sg_id;
-                s_part[base] = sa.x;
-                s_part[base + MAX_SG] = sa.y;
-                s_part[base + 2u * MAX_SG] = sa.z;
-                s_part[base + 3u * MAX_SG] = sa.w;
-                s_part[base + 4u * MAX_SG] = sb.x;
-                s_part[base + 5u * MAX_SG] = sb.y;
-                s_part[base + 6u * MAX_SG] = sb.z;
-                s_part[base + 7u * MAX_SG] = sb.w;
-                s_part[base + 8u * MAX_SG] = sc;
+            } else if sg_lane == 0u {
+                for (var c = 0u; c < 9u; c++) {
+                    s_part[base + c * MAX_SG] = 0.0;
+                }
             }
         }
         workgroupBarrier();
-        if li < cnt * 9u {
-            let local = li / 9u;
-            let c = li % 9u;
+        for (var o = li; o < cnt * 9u; o += WG) {
+            let local = o / 9u;
+            let c = o % 9u;
             let base = (local * 9u + c) * MAX_SG;
             var s = 0.0;
             for (var k = 0u; k < num_sg; k++) {

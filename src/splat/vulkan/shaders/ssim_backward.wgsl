@@ -1,5 +1,5 @@
 // Fused L1 + SSIM, pass 2: blurs pass 1's three factor planes (the blur is its own adjoint) and
-// writes dLoss/d(image) = k_l1 sign(x - y) + k_ssim (blur(g_m) + 2 x blur(g_xx) + y blur(g_xy)).
+// writes dLoss/d(image) (64 invocations per tile and channel, four pixels each) = k_l1 sign(x - y) + k_ssim (blur(g_m) + 2 x blur(g_xx) + y blur(g_xy)).
 #include "common/util.wgsl"
 #include "common/loss_params.wgsl"
 
@@ -17,7 +17,7 @@ var<workgroup> h_m: array<f32, 416>;
 var<workgroup> h_xx: array<f32, 416>;
 var<workgroup> h_xy: array<f32, 416>;
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(64)
 fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) li: u32) {
     let tile = wg.x + wg.y * nwg.x;
     let c = wg.z;
@@ -29,7 +29,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3
     let plane = c * w * h;
     let x0 = i32((tile % pc.tiles_x) * TILE) - i32(R);
     let y0 = i32((tile / pc.tiles_x) * TILE) - i32(R);
-    for (var e = li; e < EXT * EXT; e += 256u) {
+    for (var e = li; e < EXT * EXT; e += 64u) {
         let xx = x0 + i32(e % EXT);
         let yy = y0 + i32(e / EXT);
         var a = 0.0;
@@ -46,38 +46,160 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3
         s_xy[e] = d;
     }
     workgroupBarrier();
-    for (var e = li; e < EXT * TILE; e += 256u) {
+    for (var e = li; e < EXT * TILE; e += 64u) {
         let row = e / TILE;
         let col = e % TILE;
         var a = 0.0;
         var b = 0.0;
         var d = 0.0;
-        for (var k = 0u; k < 11u; k++) {
-            let wk = win(k);
-            let s = row * EXT + col + k;
-            a += wk * s_m[s];
-            b += wk * s_xx[s];
-            d += wk * s_xy[s];
+        // The 11 taps unrolled (constant push-constant reads).
+        {
+            let s = row * EXT + col + 0u;
+            a += pc.w0.x * s_m[s];
+            b += pc.w0.x * s_xx[s];
+            d += pc.w0.x * s_xy[s];
+        }
+        {
+            let s = row * EXT + col + 1u;
+            a += pc.w0.y * s_m[s];
+            b += pc.w0.y * s_xx[s];
+            d += pc.w0.y * s_xy[s];
+        }
+        {
+            let s = row * EXT + col + 2u;
+            a += pc.w0.z * s_m[s];
+            b += pc.w0.z * s_xx[s];
+            d += pc.w0.z * s_xy[s];
+        }
+        {
+            let s = row * EXT + col + 3u;
+            a += pc.w0.w * s_m[s];
+            b += pc.w0.w * s_xx[s];
+            d += pc.w0.w * s_xy[s];
+        }
+        {
+            let s = row * EXT + col + 4u;
+            a += pc.w1.x * s_m[s];
+            b += pc.w1.x * s_xx[s];
+            d += pc.w1.x * s_xy[s];
+        }
+        {
+            let s = row * EXT + col + 5u;
+            a += pc.w1.y * s_m[s];
+            b += pc.w1.y * s_xx[s];
+            d += pc.w1.y * s_xy[s];
+        }
+        {
+            let s = row * EXT + col + 6u;
+            a += pc.w1.z * s_m[s];
+            b += pc.w1.z * s_xx[s];
+            d += pc.w1.z * s_xy[s];
+        }
+        {
+            let s = row * EXT + col + 7u;
+            a += pc.w1.w * s_m[s];
+            b += pc.w1.w * s_xx[s];
+            d += pc.w1.w * s_xy[s];
+        }
+        {
+            let s = row * EXT + col + 8u;
+            a += pc.w2.x * s_m[s];
+            b += pc.w2.x * s_xx[s];
+            d += pc.w2.x * s_xy[s];
+        }
+        {
+            let s = row * EXT + col + 9u;
+            a += pc.w2.y * s_m[s];
+            b += pc.w2.y * s_xx[s];
+            d += pc.w2.y * s_xy[s];
+        }
+        {
+            let s = row * EXT + col + 10u;
+            a += pc.w2.z * s_m[s];
+            b += pc.w2.z * s_xx[s];
+            d += pc.w2.z * s_xy[s];
         }
         h_m[e] = a;
         h_xx[e] = b;
         h_xy[e] = d;
     }
     workgroupBarrier();
+    // 64 invocations, four pixels each (rows li / 16 + 4 q).
+    for (var q = 0u; q < 4u; q++) {
     let lx = li % TILE;
-    let ly = li / TILE;
+    let ly = li / TILE + 4u * q;
     let px = (tile % pc.tiles_x) * TILE + lx;
     let py = (tile / pc.tiles_x) * TILE + ly;
     if px < w && py < h {
         var bm = 0.0;
         var bxx = 0.0;
         var bxy = 0.0;
-        for (var k = 0u; k < 11u; k++) {
-            let wk = win(k);
-            let e = (ly + k) * TILE + lx;
-            bm += wk * h_m[e];
-            bxx += wk * h_xx[e];
-            bxy += wk * h_xy[e];
+        // The 11 taps unrolled (constant push-constant reads).
+        {
+            let e = (ly + 0u) * TILE + lx;
+            bm += pc.w0.x * h_m[e];
+            bxx += pc.w0.x * h_xx[e];
+            bxy += pc.w0.x * h_xy[e];
+        }
+        {
+            let e = (ly + 1u) * TILE + lx;
+            bm += pc.w0.y * h_m[e];
+            bxx += pc.w0.y * h_xx[e];
+            bxy += pc.w0.y * h_xy[e];
+        }
+        {
+            let e = (ly + 2u) * TILE + lx;
+            bm += pc.w0.z * h_m[e];
+            bxx += pc.w0.z * h_xx[e];
+            bxy += pc.w0.z * h_xy[e];
+        }
+        {
+            let e = (ly + 3u) * TILE + lx;
+            bm += pc.w0.w * h_m[e];
+            bxx += pc.w0.w * h_xx[e];
+            bxy += pc.w0.w * h_xy[e];
+        }
+        {
+            let e = (ly + 4u) * TILE + lx;
+            bm += pc.w1.x * h_m[e];
+            bxx += pc.w1.x * h_xx[e];
+            bxy += pc.w1.x * h_xy[e];
+        }
+        {
+            let e = (ly + 5u) * TILE + lx;
+            bm += pc.w1.y * h_m[e];
+            bxx += pc.w1.y * h_xx[e];
+            bxy += pc.w1.y * h_xy[e];
+        }
+        {
+            let e = (ly + 6u) * TILE + lx;
+            bm += pc.w1.z * h_m[e];
+            bxx += pc.w1.z * h_xx[e];
+            bxy += pc.w1.z * h_xy[e];
+        }
+        {
+            let e = (ly + 7u) * TILE + lx;
+            bm += pc.w1.w * h_m[e];
+            bxx += pc.w1.w * h_xx[e];
+            bxy += pc.w1.w * h_xy[e];
+        }
+        {
+            let e = (ly + 8u) * TILE + lx;
+            bm += pc.w2.x * h_m[e];
+            bxx += pc.w2.x * h_xx[e];
+            bxy += pc.w2.x * h_xy[e];
+        }
+        {
+            let e = (ly + 9u) * TILE + lx;
+            bm += pc.w2.y * h_m[e];
+            bxx += pc.w2.y * h_xx[e];
+            bxy += pc.w2.y * h_xy[e];
+        }
+        {
+            let e = (ly + 10u) * TILE + lx;
+            bm += pc.w2.z * h_m[e];
+            bxx += pc.w2.z * h_xx[e];
+            bxy += pc.w2.z * h_xy[e];
         }
         let p = py * w + px;
         let x = img[3u * p + c];
@@ -90,5 +212,6 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3
             sign = -1.0;
         }
         grad[3u * p + c] = pc.k_l1 * sign + pc.k_ssim * (bm + 2.0 * x * bxx + y * bxy);
+    }
     }
 }

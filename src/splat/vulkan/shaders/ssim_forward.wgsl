@@ -1,5 +1,5 @@
-// Fused L1 + SSIM, pass 1 (loss::ssim_plane forward): one workgroup per 16x16 tile and channel
-// (z). Loads the tile with a 5-pixel halo (zero padding), blurs x, y, x², y², xy separably in
+// Fused L1 + SSIM, pass 1 (loss::ssim_plane forward): one workgroup of 64 invocations (four
+// pixels each) per 16x16 tile and channel (z). Loads the tile with a 5-pixel halo (zero padding), blurs x, y, x², y², xy separably in
 // shared memory (horizontal then vertical, as the CPU), evaluates the SSIM map and writes the
 // three per-pixel factors that pass 2 blurs (dS/dmu_x, dS/dE[x²], dS/dE[xy]) plus per-tile
 // partial sums of SSIM and |x - y|.
@@ -25,7 +25,7 @@ var<workgroup> h_yy: array<f32, 416>;
 var<workgroup> h_xy: array<f32, 416>;
 var<workgroup> s_red: array<vec2<f32>, 32>;
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(64)
 fn main(
     @builtin(workgroup_id) wg: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
@@ -43,7 +43,7 @@ fn main(
     let h = pc.height;
     let x0 = i32((tile % pc.tiles_x) * TILE) - i32(R);
     let y0 = i32((tile / pc.tiles_x) * TILE) - i32(R);
-    for (var e = li; e < EXT * EXT; e += 256u) {
+    for (var e = li; e < EXT * EXT; e += 64u) {
         let xx = x0 + i32(e % EXT);
         let yy = y0 + i32(e / EXT);
         var a = 0.0;
@@ -57,7 +57,7 @@ fn main(
         s_y[e] = b;
     }
     workgroupBarrier();
-    for (var e = li; e < EXT * TILE; e += 256u) {
+    for (var e = li; e < EXT * TILE; e += 64u) {
         let row = e / TILE;
         let col = e % TILE;
         var sx = 0.0;
@@ -65,15 +65,105 @@ fn main(
         var sxx = 0.0;
         var syy = 0.0;
         var sxy = 0.0;
-        for (var k = 0u; k < 11u; k++) {
-            let wk = win(k);
-            let a = s_x[row * EXT + col + k];
-            let b = s_y[row * EXT + col + k];
-            sx += wk * a;
-            sy += wk * b;
-            sxx += wk * (a * a);
-            syy += wk * (b * b);
-            sxy += wk * (a * b);
+        // The 11 taps unrolled (constant push-constant reads).
+        {
+            let a = s_x[row * EXT + col + 0u];
+            let b = s_y[row * EXT + col + 0u];
+            sx += pc.w0.x * a;
+            sy += pc.w0.x * b;
+            sxx += pc.w0.x * (a * a);
+            syy += pc.w0.x * (b * b);
+            sxy += pc.w0.x * (a * b);
+        }
+        {
+            let a = s_x[row * EXT + col + 1u];
+            let b = s_y[row * EXT + col + 1u];
+            sx += pc.w0.y * a;
+            sy += pc.w0.y * b;
+            sxx += pc.w0.y * (a * a);
+            syy += pc.w0.y * (b * b);
+            sxy += pc.w0.y * (a * b);
+        }
+        {
+            let a = s_x[row * EXT + col + 2u];
+            let b = s_y[row * EXT + col + 2u];
+            sx += pc.w0.z * a;
+            sy += pc.w0.z * b;
+            sxx += pc.w0.z * (a * a);
+            syy += pc.w0.z * (b * b);
+            sxy += pc.w0.z * (a * b);
+        }
+        {
+            let a = s_x[row * EXT + col + 3u];
+            let b = s_y[row * EXT + col + 3u];
+            sx += pc.w0.w * a;
+            sy += pc.w0.w * b;
+            sxx += pc.w0.w * (a * a);
+            syy += pc.w0.w * (b * b);
+            sxy += pc.w0.w * (a * b);
+        }
+        {
+            let a = s_x[row * EXT + col + 4u];
+            let b = s_y[row * EXT + col + 4u];
+            sx += pc.w1.x * a;
+            sy += pc.w1.x * b;
+            sxx += pc.w1.x * (a * a);
+            syy += pc.w1.x * (b * b);
+            sxy += pc.w1.x * (a * b);
+        }
+        {
+            let a = s_x[row * EXT + col + 5u];
+            let b = s_y[row * EXT + col + 5u];
+            sx += pc.w1.y * a;
+            sy += pc.w1.y * b;
+            sxx += pc.w1.y * (a * a);
+            syy += pc.w1.y * (b * b);
+            sxy += pc.w1.y * (a * b);
+        }
+        {
+            let a = s_x[row * EXT + col + 6u];
+            let b = s_y[row * EXT + col + 6u];
+            sx += pc.w1.z * a;
+            sy += pc.w1.z * b;
+            sxx += pc.w1.z * (a * a);
+            syy += pc.w1.z * (b * b);
+            sxy += pc.w1.z * (a * b);
+        }
+        {
+            let a = s_x[row * EXT + col + 7u];
+            let b = s_y[row * EXT + col + 7u];
+            sx += pc.w1.w * a;
+            sy += pc.w1.w * b;
+            sxx += pc.w1.w * (a * a);
+            syy += pc.w1.w * (b * b);
+            sxy += pc.w1.w * (a * b);
+        }
+        {
+            let a = s_x[row * EXT + col + 8u];
+            let b = s_y[row * EXT + col + 8u];
+            sx += pc.w2.x * a;
+            sy += pc.w2.x * b;
+            sxx += pc.w2.x * (a * a);
+            syy += pc.w2.x * (b * b);
+            sxy += pc.w2.x * (a * b);
+        }
+        {
+            let a = s_x[row * EXT + col + 9u];
+            let b = s_y[row * EXT + col + 9u];
+            sx += pc.w2.y * a;
+            sy += pc.w2.y * b;
+            sxx += pc.w2.y * (a * a);
+            syy += pc.w2.y * (b * b);
+            sxy += pc.w2.y * (a * b);
+        }
+        {
+            let a = s_x[row * EXT + col + 10u];
+            let b = s_y[row * EXT + col + 10u];
+            sx += pc.w2.z * a;
+            sy += pc.w2.z * b;
+            sxx += pc.w2.z * (a * a);
+            syy += pc.w2.z * (b * b);
+            sxy += pc.w2.z * (a * b);
         }
         h_x[e] = sx;
         h_y[e] = sy;
@@ -82,25 +172,107 @@ fn main(
         h_xy[e] = sxy;
     }
     workgroupBarrier();
+    var part = vec2<f32>(0.0);
+    // 64 invocations, four pixels each (rows li / 16 + 4 q).
+    for (var q = 0u; q < 4u; q++) {
     let lx = li % TILE;
-    let ly = li / TILE;
+    let ly = li / TILE + 4u * q;
     let px = (tile % pc.tiles_x) * TILE + lx;
     let py = (tile / pc.tiles_x) * TILE + ly;
-    var part = vec2<f32>(0.0);
     if px < w && py < h {
         var ux = 0.0;
         var uy = 0.0;
         var exx = 0.0;
         var eyy = 0.0;
         var exy = 0.0;
-        for (var k = 0u; k < 11u; k++) {
-            let wk = win(k);
-            let e = (ly + k) * TILE + lx;
-            ux += wk * h_x[e];
-            uy += wk * h_y[e];
-            exx += wk * h_xx[e];
-            eyy += wk * h_yy[e];
-            exy += wk * h_xy[e];
+        // The 11 taps unrolled (constant push-constant reads).
+        {
+            let e = (ly + 0u) * TILE + lx;
+            ux += pc.w0.x * h_x[e];
+            uy += pc.w0.x * h_y[e];
+            exx += pc.w0.x * h_xx[e];
+            eyy += pc.w0.x * h_yy[e];
+            exy += pc.w0.x * h_xy[e];
+        }
+        {
+            let e = (ly + 1u) * TILE + lx;
+            ux += pc.w0.y * h_x[e];
+            uy += pc.w0.y * h_y[e];
+            exx += pc.w0.y * h_xx[e];
+            eyy += pc.w0.y * h_yy[e];
+            exy += pc.w0.y * h_xy[e];
+        }
+        {
+            let e = (ly + 2u) * TILE + lx;
+            ux += pc.w0.z * h_x[e];
+            uy += pc.w0.z * h_y[e];
+            exx += pc.w0.z * h_xx[e];
+            eyy += pc.w0.z * h_yy[e];
+            exy += pc.w0.z * h_xy[e];
+        }
+        {
+            let e = (ly + 3u) * TILE + lx;
+            ux += pc.w0.w * h_x[e];
+            uy += pc.w0.w * h_y[e];
+            exx += pc.w0.w * h_xx[e];
+            eyy += pc.w0.w * h_yy[e];
+            exy += pc.w0.w * h_xy[e];
+        }
+        {
+            let e = (ly + 4u) * TILE + lx;
+            ux += pc.w1.x * h_x[e];
+            uy += pc.w1.x * h_y[e];
+            exx += pc.w1.x * h_xx[e];
+            eyy += pc.w1.x * h_yy[e];
+            exy += pc.w1.x * h_xy[e];
+        }
+        {
+            let e = (ly + 5u) * TILE + lx;
+            ux += pc.w1.y * h_x[e];
+            uy += pc.w1.y * h_y[e];
+            exx += pc.w1.y * h_xx[e];
+            eyy += pc.w1.y * h_yy[e];
+            exy += pc.w1.y * h_xy[e];
+        }
+        {
+            let e = (ly + 6u) * TILE + lx;
+            ux += pc.w1.z * h_x[e];
+            uy += pc.w1.z * h_y[e];
+            exx += pc.w1.z * h_xx[e];
+            eyy += pc.w1.z * h_yy[e];
+            exy += pc.w1.z * h_xy[e];
+        }
+        {
+            let e = (ly + 7u) * TILE + lx;
+            ux += pc.w1.w * h_x[e];
+            uy += pc.w1.w * h_y[e];
+            exx += pc.w1.w * h_xx[e];
+            eyy += pc.w1.w * h_yy[e];
+            exy += pc.w1.w * h_xy[e];
+        }
+        {
+            let e = (ly + 8u) * TILE + lx;
+            ux += pc.w2.x * h_x[e];
+            uy += pc.w2.x * h_y[e];
+            exx += pc.w2.x * h_xx[e];
+            eyy += pc.w2.x * h_yy[e];
+            exy += pc.w2.x * h_xy[e];
+        }
+        {
+            let e = (ly + 9u) * TILE + lx;
+            ux += pc.w2.y * h_x[e];
+            uy += pc.w2.y * h_y[e];
+            exx += pc.w2.y * h_xx[e];
+            eyy += pc.w2.y * h_yy[e];
+            exy += pc.w2.y * h_xy[e];
+        }
+        {
+            let e = (ly + 10u) * TILE + lx;
+            ux += pc.w2.z * h_x[e];
+            uy += pc.w2.z * h_y[e];
+            exx += pc.w2.z * h_xx[e];
+            eyy += pc.w2.z * h_yy[e];
+            exy += pc.w2.z * h_xy[e];
         }
         let sx = exx - ux * ux;
         let sy = eyy - uy * uy;
@@ -119,7 +291,8 @@ fn main(
         g_xx[plane + p] = -s * b1 / d;
         g_xy[plane + p] = 2.0 * a1 / d;
         let centre = (ly + R) * EXT + lx + R;
-        part = vec2<f32>(s, abs(s_x[centre] - s_y[centre]));
+        part += vec2<f32>(s, abs(s_x[centre] - s_y[centre]));
+    }
     }
     let sg = subgroupAdd(part);
     if sg_lane == 0u {

@@ -1,0 +1,102 @@
+//! Operations glue: MQTT credentials (never in the config) and systemd notifications
+//! (`Type=notify`: READY, STATUS, WATCHDOG, STOPPING; no-ops outside systemd).
+//!
+//! The password is read from `mqtt.password_file`, or else from
+//! `$CREDENTIALS_DIRECTORY/mqtt-password` (systemd `LoadCredential=mqtt-password:...`); the
+//! user name is `mqtt.username`. A trailing newline is stripped.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use sd_notify::NotifyState;
+
+use super::DaemonError;
+use crate::config::MqttConfig;
+
+/// Name of the systemd credential holding the MQTT password.
+pub const PASSWORD_CREDENTIAL: &str = "mqtt-password";
+
+/// `(username, password)` for the broker, or `None` for anonymous access.
+pub fn load_credentials(cfg: &MqttConfig) -> Result<Option<(String, String)>, DaemonError> {
+    let from_env = std::env::var_os("CREDENTIALS_DIRECTORY")
+        .map(|d| PathBuf::from(d).join(PASSWORD_CREDENTIAL))
+        .filter(|p| p.exists());
+    let file = cfg.password_file.clone().or(from_env);
+    match (&cfg.username, file) {
+        (None, None) => Ok(None),
+        (None, Some(f)) => Err(DaemonError::Credentials(format!(
+            "a password is configured ({}) but mqtt.username is not set",
+            f.display()
+        ))),
+        (Some(u), None) => Err(DaemonError::Credentials(format!(
+            "mqtt.username is {u:?} but there is no password: set mqtt.password_file or provide the systemd credential {PASSWORD_CREDENTIAL}"
+        ))),
+        (Some(u), Some(f)) => {
+            let text = std::fs::read_to_string(&f)
+                .map_err(|e| DaemonError::Credentials(format!("cannot read the password file {}: {e}", f.display())))?;
+            let pw = text.strip_suffix('\n').unwrap_or(&text);
+            let pw = pw.strip_suffix('\r').unwrap_or(pw);
+            if pw.is_empty() {
+                return Err(DaemonError::Credentials(format!("the password file {} is empty", f.display())));
+            }
+            Ok(Some((u.clone(), pw.to_string())))
+        }
+    }
+}
+
+fn notify(state: &[NotifyState<'_>]) {
+    if std::env::var_os("NOTIFY_SOCKET").is_some() {
+        if let Err(e) = sd_notify::notify(state) {
+            tracing::debug!(error = %e, "sd_notify failed");
+        }
+    }
+}
+
+/// Tells systemd the daemon is up.
+pub fn notify_ready() {
+    notify(&[NotifyState::Ready, NotifyState::Status("idle")]);
+}
+
+/// Sets the one-line status `systemctl status` shows.
+pub fn notify_status(status: &str) {
+    notify(&[NotifyState::Status(status)]);
+}
+
+/// Feeds the watchdog.
+pub fn notify_watchdog() {
+    notify(&[NotifyState::Watchdog]);
+}
+
+/// Tells systemd a stop has begun.
+pub fn notify_stopping() {
+    notify(&[NotifyState::Stopping, NotifyState::Status("stopping")]);
+}
+
+/// `WatchdogSec=` of the unit, when systemd asked for watchdog pings.
+pub fn watchdog_interval() -> Option<Duration> {
+    sd_notify::watchdog_enabled()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn credentials_from_a_file_and_their_errors() {
+        let dir = tempfile::tempdir().unwrap();
+        let f = dir.path().join("pw");
+        std::fs::write(&f, "s3cret\n").unwrap();
+        let mut cfg = MqttConfig {
+            username: Some("rig".into()),
+            password_file: Some(f.clone()),
+            ..MqttConfig::default()
+        };
+        assert_eq!(load_credentials(&cfg).unwrap(), Some(("rig".into(), "s3cret".into())));
+        std::fs::write(&f, "\n").unwrap();
+        assert!(load_credentials(&cfg).unwrap_err().to_string().contains("is empty"));
+        cfg.password_file = Some(dir.path().join("missing"));
+        assert!(load_credentials(&cfg).unwrap_err().to_string().contains("cannot read the password file"));
+        cfg.username = None;
+        assert!(load_credentials(&cfg).unwrap_err().to_string().contains("mqtt.username is not set"));
+    }
+}

@@ -1,0 +1,171 @@
+//! Processing jobs: a captured dataset goes through the pipeline (CPU/GPU heavy, blocking, on
+//! `spawn_blocking` under the daemon's semaphore of `pipeline.max_concurrent` permits), its
+//! summary is stored in the state database, then handed to the publisher's outbox.
+//!
+//! Exactly-once rules: a job whose summary is in the state database is never processed again;
+//! a job interrupted while processing is run again from the start (its partial results are
+//! overwritten); a `summary.json` for the same scan and plot found in the result folder (the
+//! pipeline finished but the process died before recording it) is taken as the result.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use time::OffsetDateTime;
+use tracing::Instrument;
+
+use super::state::{PlotScan, ScanStatus};
+use super::{Ctx, DaemonError};
+use crate::publish::{Phase, PlotSummary, ScanOutcome, Severity};
+
+/// One dataset to process.
+#[derive(Clone, Debug)]
+pub struct ProcessJob {
+    pub rig_id: String,
+    pub scan_id: String,
+    pub plot_id: String,
+    pub dataset: PathBuf,
+    pub result: PathBuf,
+    pub captured_at: OffsetDateTime,
+    pub cameras_missing: Vec<u32>,
+    pub warnings: Vec<String>,
+}
+
+/// What processing gives back.
+#[derive(Clone, Debug)]
+pub struct ProcessDone {
+    pub summary: PlotSummary,
+    /// (stage, seconds) in order.
+    pub stages: Vec<(String, f64)>,
+}
+
+/// The processing step of the daemon (the pipeline in production; tests may plug another).
+pub trait Processor: Send + Sync {
+    /// Processes `job.dataset` into `job.result`; the error is one line.
+    fn process(&self, cfg: &crate::config::Config, job: &ProcessJob) -> Result<ProcessDone, String>;
+}
+
+fn parse_time(s: Option<&str>) -> OffsetDateTime {
+    s.and_then(|s| OffsetDateTime::parse(s, &time::format_description::well_known::Rfc3339).ok())
+        .unwrap_or(OffsetDateTime::UNIX_EPOCH)
+}
+
+/// A summary the pipeline already wrote for this very scan and plot.
+fn finished_summary(scan: &PlotScan) -> Option<PlotSummary> {
+    let bytes = std::fs::read(scan.result.join("summary.json")).ok()?;
+    let s = PlotSummary::from_json(&bytes).ok()?;
+    (s.scan_id == scan.scan_id && s.plot_id == scan.plot_id).then_some(s)
+}
+
+/// Processes (unless already done) and publishes one plot scan.
+pub(crate) async fn process_and_publish(ctx: &Arc<Ctx>, scan: PlotScan) -> Result<(), DaemonError> {
+    let (scan_id, plot_id) = (scan.scan_id.clone(), scan.plot_id.clone());
+    let span = tracing::info_span!("process", scan_id = %scan_id, plot = %plot_id);
+    process_inner(ctx, scan, scan_id, plot_id).instrument(span).await
+}
+
+async fn process_inner(
+    ctx: &Arc<Ctx>,
+    scan: PlotScan,
+    scan_id: String,
+    plot_id: String,
+) -> Result<(), DaemonError> {
+    let summary = match (&scan.status, &scan.summary) {
+        (ScanStatus::Processed, Some(json)) => PlotSummary::from_json(json.as_bytes())?,
+        _ => {
+            let _permit = ctx
+                .sem
+                .clone()
+                .acquire_owned()
+                .await
+                .map_err(|_| DaemonError::Failed("processing queue closed".into()))?;
+            let reuse = if scan.process_attempts > 0 { finished_summary(&scan) } else { None };
+            let summary = match reuse {
+                Some(s) => {
+                    tracing::info!("processing had finished before the restart; using its summary.json");
+                    s
+                }
+                None => {
+                    ctx.db(|db| db.start_processing(&scan_id, &plot_id))?;
+                    ctx.state(Phase::Processing, Some(&plot_id), None, Some(&scan_id), 0.0);
+                    let job = ProcessJob {
+                        rig_id: ctx.cfg.rig.id.clone(),
+                        scan_id: scan_id.clone(),
+                        plot_id: plot_id.clone(),
+                        dataset: scan.dataset.clone(),
+                        result: scan.result.clone(),
+                        captured_at: parse_time(scan.captured_at.as_deref()),
+                        cameras_missing: scan.cameras_missing.clone(),
+                        warnings: scan.warnings.clone(),
+                    };
+                    let processor = ctx.processor.clone();
+                    let cfg = ctx.cfg.clone();
+                    let pspan = tracing::info_span!("pipeline");
+                    let t = std::time::Instant::now();
+                    let r = tokio::task::spawn_blocking(move || {
+                        let _e = pspan.enter();
+                        processor.process(&cfg, &job)
+                    })
+                    .await
+                    .unwrap_or_else(|e| Err(format!("processing panicked: {e}")));
+                    match r {
+                        Ok(done) => {
+                            super::lock(&ctx.timings).extend(done.stages.iter().cloned());
+                            let stages: Vec<String> =
+                                done.stages.iter().map(|(s, t)| format!("{s} {t:.1} s")).collect();
+                            tracing::info!(total_s = t.elapsed().as_secs_f64(), stages = %stages.join(", "), n_heads = done.summary.n_heads, "processed");
+                            done.summary
+                        }
+                        Err(e) => {
+                            ctx.db(|db| db.set_status(&scan_id, &plot_id, ScanStatus::Failed, Some(&e)))?;
+                            ctx.event(
+                                "scan_failed",
+                                Severity::Error,
+                                format!("processing {scan_id}/{plot_id} failed: {e}"),
+                            );
+                            ctx.finish_scan(&scan_id, &plot_id, ScanOutcome::Failed);
+                            return Ok(());
+                        }
+                    }
+                }
+            };
+            let json = String::from_utf8(summary.to_json()).unwrap_or_default();
+            ctx.db(|db| db.set_processed(&scan_id, &plot_id, &json))?;
+            summary
+        }
+    };
+    ctx.state(Phase::Publishing, Some(&plot_id), None, Some(&scan_id), 1.0);
+    ctx.publisher.publish_summary(&summary).await?;
+    ctx.db(|db| db.set_status(&scan_id, &plot_id, ScanStatus::Published, None))?;
+    let outcome =
+        if summary.quality.cameras_missing.is_empty() { ScanOutcome::Ok } else { ScanOutcome::Partial };
+    ctx.event(
+        "scan_finished",
+        Severity::Info,
+        format!(
+            "scan {scan_id} of plot {plot_id}: {} heads, summary {} queued for the broker",
+            summary.n_heads, summary.msg_id
+        ),
+    );
+    ctx.finish_scan(&scan_id, &plot_id, outcome);
+    ctx.state(Phase::Idle, None, None, None, 0.0);
+    Ok(())
+}
+
+/// The processing the daemon runs: [`crate::pipeline::process`] (detection, training, 3D
+/// instances, traits, `summary.json`, `metrics.json`, the report) with the `[pipeline]` options
+/// of the config and the job's scan id, capture time, missing cameras and warnings.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct PipelineProcessor;
+
+impl Processor for PipelineProcessor {
+    fn process(&self, cfg: &crate::config::Config, job: &ProcessJob) -> Result<ProcessDone, String> {
+        let mut opts = crate::pipeline::ProcessOptions::from_config(cfg).map_err(|e| e.to_string())?;
+        opts.rig_id = job.rig_id.clone();
+        opts.scan_id = Some(job.scan_id.clone());
+        opts.captured_at = Some(job.captured_at);
+        opts.cameras_missing = job.cameras_missing.clone();
+        opts.warnings = job.warnings.clone();
+        let out = crate::pipeline::process(&job.dataset, &job.result, &opts).map_err(|e| e.to_string())?;
+        Ok(ProcessDone { stages: out.ran(), summary: out.summary })
+    }
+}

@@ -1,0 +1,482 @@
+//! The daemon's durable state: one SQLite database (WAL, `synchronous = FULL`) at
+//! `<storage.root>/state/wheatd.sqlite`. The publish outbox is its own database beside it
+//! (`state/outbox.sqlite`, owned by `publish`).
+//!
+//! Tables:
+//! - `runs`: one row per started run (scheduled, catch-up or manual); `occurrence` is the
+//!   schedule start it belongs to, so a restart inside the window does not start it again.
+//! - `plot_scans`: one row per (scan, plot) — the scan state machine and its processing job:
+//!   `capturing` → `captured` → `processing` → `processed` (summary stored here) →
+//!   `published` (in the outbox); or `failed` / `refused`. `process_attempts` counts starts of
+//!   processing.
+//! - `positions`: one row per rig position whose frames are all on disk (committed after the
+//!   images are written and fsynced), with the capture metadata as JSON.
+//!
+//! Every state change is one transaction, so a SIGKILL leaves either the old or the new state.
+
+use std::path::{Path, PathBuf};
+
+use rusqlite::{params, Connection, OptionalExtension};
+use serde::{Deserialize, Serialize};
+
+use super::DaemonError;
+
+const SCHEMA_VERSION: i64 = 1;
+
+const CREATE: &str = "
+CREATE TABLE runs (
+    scan_id     TEXT PRIMARY KEY,
+    occurrence  TEXT,
+    trigger     TEXT NOT NULL,
+    started_at  TEXT NOT NULL,
+    window_end  TEXT,
+    finished_at TEXT
+);
+CREATE TABLE plot_scans (
+    scan_id          TEXT NOT NULL,
+    plot_id          TEXT NOT NULL,
+    status           TEXT NOT NULL,
+    dataset          TEXT NOT NULL,
+    result           TEXT NOT NULL,
+    captured_at      TEXT,
+    cameras_missing  TEXT NOT NULL DEFAULT '[]',
+    warnings         TEXT NOT NULL DEFAULT '[]',
+    error            TEXT,
+    summary          TEXT,
+    process_attempts INTEGER NOT NULL DEFAULT 0,
+    raw_pruned       INTEGER NOT NULL DEFAULT 0,
+    created_at       TEXT NOT NULL,
+    updated_at       TEXT NOT NULL,
+    PRIMARY KEY (scan_id, plot_id)
+);
+CREATE TABLE positions (
+    scan_id     TEXT NOT NULL,
+    plot_id     TEXT NOT NULL,
+    position    INTEGER NOT NULL,
+    captured_at TEXT NOT NULL,
+    meta        TEXT NOT NULL,
+    PRIMARY KEY (scan_id, plot_id, position)
+);
+";
+
+/// Where a plot scan is in its life.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ScanStatus {
+    Capturing,
+    Captured,
+    Processing,
+    Processed,
+    Published,
+    Failed,
+    Refused,
+}
+
+impl ScanStatus {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ScanStatus::Capturing => "capturing",
+            ScanStatus::Captured => "captured",
+            ScanStatus::Processing => "processing",
+            ScanStatus::Processed => "processed",
+            ScanStatus::Published => "published",
+            ScanStatus::Failed => "failed",
+            ScanStatus::Refused => "refused",
+        }
+    }
+
+    fn parse(s: &str) -> Option<ScanStatus> {
+        [
+            ScanStatus::Capturing,
+            ScanStatus::Captured,
+            ScanStatus::Processing,
+            ScanStatus::Processed,
+            ScanStatus::Published,
+            ScanStatus::Failed,
+            ScanStatus::Refused,
+        ]
+        .into_iter()
+        .find(|x| x.as_str() == s)
+    }
+
+    /// Work remains (capture, processing or publishing).
+    pub fn is_open(self) -> bool {
+        matches!(
+            self,
+            ScanStatus::Capturing | ScanStatus::Captured | ScanStatus::Processing | ScanStatus::Processed
+        )
+    }
+}
+
+/// One row of `plot_scans`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PlotScan {
+    pub scan_id: String,
+    pub plot_id: String,
+    pub status: ScanStatus,
+    pub dataset: PathBuf,
+    pub result: PathBuf,
+    /// RFC 3339 UTC time of the first frame.
+    pub captured_at: Option<String>,
+    pub cameras_missing: Vec<u32>,
+    pub warnings: Vec<String>,
+    pub error: Option<String>,
+    /// The plot summary JSON once processed.
+    pub summary: Option<String>,
+    pub process_attempts: u32,
+    pub raw_pruned: bool,
+    pub created_at: String,
+}
+
+/// The daemon's state database.
+#[derive(Debug)]
+pub struct StateDb {
+    conn: Connection,
+    path: PathBuf,
+}
+
+/// Now as RFC 3339 UTC (milliseconds).
+pub fn now_rfc3339() -> String {
+    jiff::Timestamp::now().round(jiff::Unit::Millisecond).unwrap_or(jiff::Timestamp::now()).to_string()
+}
+
+impl StateDb {
+    /// Opens (creating if needed) the database at `path`.
+    pub fn open(path: impl AsRef<Path>) -> Result<StateDb, DaemonError> {
+        let path = path.as_ref().to_path_buf();
+        let err = |what: &str, e: &dyn std::fmt::Display| DaemonError::State {
+            path: path.clone(),
+            msg: format!("{what}: {e}"),
+        };
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir).map_err(|e| err("cannot create its folder", &e))?;
+        }
+        let conn = Connection::open(&path).map_err(|e| err("cannot open", &e))?;
+        conn.busy_timeout(std::time::Duration::from_secs(5))
+            .map_err(|e| err("cannot set busy timeout", &e))?;
+        let mode: String = conn
+            .pragma_update_and_check(None, "journal_mode", "WAL", |r| r.get(0))
+            .map_err(|e| err("cannot enable WAL", &e))?;
+        if !mode.eq_ignore_ascii_case("wal") {
+            return Err(err("cannot enable WAL journal mode, got", &mode));
+        }
+        conn.pragma_update(None, "synchronous", "FULL").map_err(|e| err("cannot set synchronous", &e))?;
+        let version: i64 = conn
+            .pragma_query_value(None, "user_version", |r| r.get(0))
+            .map_err(|e| err("cannot read", &e))?;
+        match version {
+            0 => conn
+                .execute_batch(&format!("BEGIN; {CREATE} PRAGMA user_version = {SCHEMA_VERSION}; COMMIT;"))
+                .map_err(|e| err("cannot create tables", &e))?,
+            SCHEMA_VERSION => {}
+            v => {
+                return Err(err(
+                    "unsupported schema version",
+                    &format!("{v}, this build reads {SCHEMA_VERSION}"),
+                ))
+            }
+        }
+        conn.query_row("SELECT count(*) FROM plot_scans", [], |r| r.get::<_, i64>(0))
+            .map_err(|e| err("not a wheatd state database", &e))?;
+        Ok(StateDb { conn, path })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    fn err(&self, op: &str, e: rusqlite::Error) -> DaemonError {
+        DaemonError::State { path: self.path.clone(), msg: format!("{op}: {e}") }
+    }
+
+    /// Records a started run; false if `scan_id` was already recorded.
+    pub fn start_run(
+        &self,
+        scan_id: &str,
+        occurrence: Option<&str>,
+        trigger: &str,
+        window_end: Option<&str>,
+    ) -> Result<bool, DaemonError> {
+        let n = self
+            .conn
+            .execute(
+                "INSERT OR IGNORE INTO runs (scan_id, occurrence, trigger, started_at, window_end)
+                 VALUES (?1, ?2, ?3, ?4, ?5)",
+                params![scan_id, occurrence, trigger, now_rfc3339(), window_end],
+            )
+            .map_err(|e| self.err("cannot record run", e))?;
+        Ok(n > 0)
+    }
+
+    /// Marks a run finished.
+    pub fn finish_run(&self, scan_id: &str) -> Result<(), DaemonError> {
+        self.conn
+            .execute("UPDATE runs SET finished_at = ?2 WHERE scan_id = ?1", params![scan_id, now_rfc3339()])
+            .map_err(|e| self.err("cannot update run", e))?;
+        Ok(())
+    }
+
+    /// The latest schedule occurrence a run was started for (RFC 3339).
+    pub fn last_occurrence(&self) -> Result<Option<String>, DaemonError> {
+        self.conn
+            .query_row("SELECT max(occurrence) FROM runs WHERE occurrence IS NOT NULL", [], |r| r.get(0))
+            .map_err(|e| self.err("cannot read runs", e))
+    }
+
+    /// Scheduled runs started but not finished: (scan_id, window_end RFC 3339).
+    pub fn unfinished_runs(&self) -> Result<Vec<(String, Option<String>)>, DaemonError> {
+        let mut st = self
+            .conn
+            .prepare("SELECT scan_id, window_end FROM runs WHERE finished_at IS NULL AND occurrence IS NOT NULL ORDER BY started_at")
+            .map_err(|e| self.err("cannot read runs", e))?;
+        let rows = st
+            .query_map([], |r| Ok((r.get(0)?, r.get(1)?)))
+            .map_err(|e| self.err("cannot read runs", e))?
+            .collect::<rusqlite::Result<Vec<_>>>()
+            .map_err(|e| self.err("cannot read runs", e))?;
+        Ok(rows)
+    }
+
+    /// Creates the row of a new plot scan in `capturing` (no-op if it exists).
+    pub fn create_plot_scan(
+        &self,
+        scan_id: &str,
+        plot_id: &str,
+        dataset: &Path,
+        result: &Path,
+    ) -> Result<(), DaemonError> {
+        let now = now_rfc3339();
+        self.conn
+            .execute(
+                "INSERT OR IGNORE INTO plot_scans (scan_id, plot_id, status, dataset, result, created_at, updated_at)
+                 VALUES (?1, ?2, 'capturing', ?3, ?4, ?5, ?5)",
+                params![scan_id, plot_id, dataset.to_string_lossy(), result.to_string_lossy(), now],
+            )
+            .map_err(|e| self.err("cannot create plot scan", e))?;
+        Ok(())
+    }
+
+    /// Sets the status (and optionally the error) of a plot scan.
+    pub fn set_status(
+        &self,
+        scan_id: &str,
+        plot_id: &str,
+        status: ScanStatus,
+        error: Option<&str>,
+    ) -> Result<(), DaemonError> {
+        self.conn
+            .execute(
+                "UPDATE plot_scans SET status = ?3, error = coalesce(?4, error), updated_at = ?5
+                 WHERE scan_id = ?1 AND plot_id = ?2",
+                params![scan_id, plot_id, status.as_str(), error, now_rfc3339()],
+            )
+            .map_err(|e| self.err("cannot update plot scan", e))?;
+        Ok(())
+    }
+
+    /// Capture finished: first-frame time, missing cameras, warnings; status `captured`.
+    pub fn set_captured(
+        &self,
+        scan_id: &str,
+        plot_id: &str,
+        captured_at: &str,
+        cameras_missing: &[u32],
+        warnings: &[String],
+    ) -> Result<(), DaemonError> {
+        let missing = serde_json::to_string(cameras_missing).unwrap_or_else(|_| "[]".into());
+        let warnings = serde_json::to_string(warnings).unwrap_or_else(|_| "[]".into());
+        self.conn
+            .execute(
+                "UPDATE plot_scans SET status = 'captured', captured_at = ?3, cameras_missing = ?4,
+                     warnings = ?5, updated_at = ?6 WHERE scan_id = ?1 AND plot_id = ?2",
+                params![scan_id, plot_id, captured_at, missing, warnings, now_rfc3339()],
+            )
+            .map_err(|e| self.err("cannot update plot scan", e))?;
+        Ok(())
+    }
+
+    /// Processing starts: status `processing`, one more attempt.
+    pub fn start_processing(&self, scan_id: &str, plot_id: &str) -> Result<(), DaemonError> {
+        self.conn
+            .execute(
+                "UPDATE plot_scans SET status = 'processing', process_attempts = process_attempts + 1,
+                     updated_at = ?3 WHERE scan_id = ?1 AND plot_id = ?2",
+                params![scan_id, plot_id, now_rfc3339()],
+            )
+            .map_err(|e| self.err("cannot update plot scan", e))?;
+        Ok(())
+    }
+
+    /// Processing done: the summary JSON is stored; status `processed`.
+    pub fn set_processed(&self, scan_id: &str, plot_id: &str, summary_json: &str) -> Result<(), DaemonError> {
+        self.conn
+            .execute(
+                "UPDATE plot_scans SET status = 'processed', summary = ?3, updated_at = ?4
+                 WHERE scan_id = ?1 AND plot_id = ?2",
+                params![scan_id, plot_id, summary_json, now_rfc3339()],
+            )
+            .map_err(|e| self.err("cannot update plot scan", e))?;
+        Ok(())
+    }
+
+    /// Raw images of a plot scan were deleted by the retention policy.
+    pub fn set_raw_pruned(&self, scan_id: &str, plot_id: &str) -> Result<(), DaemonError> {
+        self.conn
+            .execute(
+                "UPDATE plot_scans SET raw_pruned = 1, updated_at = ?3 WHERE scan_id = ?1 AND plot_id = ?2",
+                params![scan_id, plot_id, now_rfc3339()],
+            )
+            .map_err(|e| self.err("cannot update plot scan", e))?;
+        Ok(())
+    }
+
+    fn row(r: &rusqlite::Row<'_>) -> rusqlite::Result<(PlotScan, String, String, String)> {
+        let status: String = r.get(2)?;
+        Ok((
+            PlotScan {
+                scan_id: r.get(0)?,
+                plot_id: r.get(1)?,
+                status: ScanStatus::Failed,
+                dataset: PathBuf::from(r.get::<_, String>(3)?),
+                result: PathBuf::from(r.get::<_, String>(4)?),
+                captured_at: r.get(5)?,
+                cameras_missing: Vec::new(),
+                warnings: Vec::new(),
+                error: r.get(8)?,
+                summary: r.get(9)?,
+                process_attempts: r.get(10)?,
+                raw_pruned: r.get::<_, i64>(11)? != 0,
+                created_at: r.get(12)?,
+            },
+            status,
+            r.get(6)?,
+            r.get(7)?,
+        ))
+    }
+
+    fn finish_row(
+        &self,
+        (mut p, status, missing, warnings): (PlotScan, String, String, String),
+    ) -> Result<PlotScan, DaemonError> {
+        let bad = |what: &str, v: &str| DaemonError::State {
+            path: self.path.clone(),
+            msg: format!("plot scan {}/{}: unreadable {what} {v:?}", p.scan_id, p.plot_id),
+        };
+        p.status = ScanStatus::parse(&status).ok_or_else(|| bad("status", &status))?;
+        p.cameras_missing = serde_json::from_str(&missing).map_err(|_| bad("cameras_missing", &missing))?;
+        p.warnings = serde_json::from_str(&warnings).map_err(|_| bad("warnings", &warnings))?;
+        Ok(p)
+    }
+
+    const COLUMNS: &'static str =
+        "scan_id, plot_id, status, dataset, result, captured_at, cameras_missing, warnings,
+        error, summary, process_attempts, raw_pruned, created_at";
+
+    /// One plot scan.
+    pub fn plot_scan(&self, scan_id: &str, plot_id: &str) -> Result<Option<PlotScan>, DaemonError> {
+        let sql = format!("SELECT {} FROM plot_scans WHERE scan_id = ?1 AND plot_id = ?2", Self::COLUMNS);
+        let raw = self
+            .conn
+            .query_row(&sql, params![scan_id, plot_id], Self::row)
+            .optional()
+            .map_err(|e| self.err("cannot read plot scan", e))?;
+        raw.map(|r| self.finish_row(r)).transpose()
+    }
+
+    /// Every plot scan, oldest first.
+    pub fn plot_scans(&self) -> Result<Vec<PlotScan>, DaemonError> {
+        let sql = format!("SELECT {} FROM plot_scans ORDER BY created_at, scan_id, plot_id", Self::COLUMNS);
+        let mut st = self.conn.prepare(&sql).map_err(|e| self.err("cannot read plot scans", e))?;
+        let rows = st
+            .query_map([], Self::row)
+            .map_err(|e| self.err("cannot read plot scans", e))?
+            .collect::<rusqlite::Result<Vec<_>>>()
+            .map_err(|e| self.err("cannot read plot scans", e))?;
+        rows.into_iter().map(|r| self.finish_row(r)).collect()
+    }
+
+    /// Commits a captured position (its frames are on disk).
+    pub fn commit_position<T: Serialize>(
+        &self,
+        scan_id: &str,
+        plot_id: &str,
+        position: u32,
+        captured_at: &str,
+        meta: &T,
+    ) -> Result<(), DaemonError> {
+        let meta = serde_json::to_string(meta).map_err(|e| DaemonError::State {
+            path: self.path.clone(),
+            msg: format!("cannot encode position metadata: {e}"),
+        })?;
+        self.conn
+            .execute(
+                "INSERT OR REPLACE INTO positions (scan_id, plot_id, position, captured_at, meta)
+                 VALUES (?1, ?2, ?3, ?4, ?5)",
+                params![scan_id, plot_id, position, captured_at, meta],
+            )
+            .map_err(|e| self.err("cannot commit position", e))?;
+        Ok(())
+    }
+
+    /// The committed positions of a plot scan: (position, metadata JSON), in order.
+    pub fn positions(&self, scan_id: &str, plot_id: &str) -> Result<Vec<(u32, String)>, DaemonError> {
+        let mut st = self
+            .conn
+            .prepare(
+                "SELECT position, meta FROM positions WHERE scan_id = ?1 AND plot_id = ?2 ORDER BY position",
+            )
+            .map_err(|e| self.err("cannot read positions", e))?;
+        let rows = st
+            .query_map(params![scan_id, plot_id], |r| Ok((r.get(0)?, r.get(1)?)))
+            .map_err(|e| self.err("cannot read positions", e))?
+            .collect::<rusqlite::Result<Vec<_>>>()
+            .map_err(|e| self.err("cannot read positions", e))?;
+        Ok(rows)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn plot_scan_life_cycle_survives_reopening() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("state/wheatd.sqlite");
+        {
+            let db = StateDb::open(&path).unwrap();
+            assert!(db.start_run("s1", Some("2026-06-12T20:00:00Z"), "schedule", None).unwrap());
+            assert!(!db.start_run("s1", Some("2026-06-12T20:00:00Z"), "schedule", None).unwrap(), "once");
+            db.create_plot_scan("s1", "p1", Path::new("/d"), Path::new("/r")).unwrap();
+            db.commit_position("s1", "p1", 1, "t1", &serde_json::json!({"frames": 12})).unwrap();
+            db.commit_position("s1", "p1", 1, "t1", &serde_json::json!({"frames": 12})).unwrap();
+        }
+        let db = StateDb::open(&path).unwrap();
+        assert_eq!(db.last_occurrence().unwrap().as_deref(), Some("2026-06-12T20:00:00Z"));
+        let p = db.plot_scan("s1", "p1").unwrap().unwrap();
+        assert_eq!(p.status, ScanStatus::Capturing);
+        assert_eq!(db.positions("s1", "p1").unwrap(), vec![(1, "{\"frames\":12}".to_string())], "once");
+        db.set_captured("s1", "p1", "t0", &[7], &["camera 7 lost".into()]).unwrap();
+        db.start_processing("s1", "p1").unwrap();
+        db.set_processed("s1", "p1", "{}").unwrap();
+        let p = db.plot_scan("s1", "p1").unwrap().unwrap();
+        assert_eq!(
+            (p.status, p.cameras_missing.as_slice(), p.process_attempts, p.summary.as_deref()),
+            (ScanStatus::Processed, &[7][..], 1, Some("{}"))
+        );
+        assert!(p.status.is_open());
+        db.set_status("s1", "p1", ScanStatus::Published, None).unwrap();
+        assert!(!db.plot_scans().unwrap()[0].status.is_open());
+        let mode: String = db.conn.pragma_query_value(None, "journal_mode", |r| r.get(0)).unwrap();
+        assert_eq!(mode, "wal");
+    }
+
+    #[test]
+    fn not_a_database_names_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("wheatd.sqlite");
+        std::fs::write(&path, "plain text that is long enough to be read as a header by sqlite").unwrap();
+        let e = StateDb::open(&path).unwrap_err().to_string();
+        assert!(e.contains(&path.display().to_string()), "{e}");
+    }
+}

@@ -1,0 +1,265 @@
+//! Shared by the daemon integration tests: a real Mosquitto on 127.0.0.1 (killed on drop), a
+//! `mosquitto_sub` recorder of everything under the rig's prefix, the `wheatd` binary, and a
+//! simulated `tiny` rig config. Every wait is bounded ([`WAIT`]); waits are failure bounds,
+//! not timing assertions. Needs the Debian packages `mosquitto` and `mosquitto-clients`.
+
+#![allow(dead_code)]
+
+use std::fs::File;
+use std::net::{TcpListener, TcpStream};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+/// Upper bound of every wait (a night of the `tiny` plot on a busy 2-core machine included).
+pub const WAIT: Duration = Duration::from_secs(300);
+pub const PREFIX: &str = "wheat3dgs/sim-rig";
+
+pub fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+fn mosquitto_binary() -> PathBuf {
+    for p in ["/usr/sbin/mosquitto", "/usr/bin/mosquitto", "/usr/local/sbin/mosquitto"] {
+        if Path::new(p).exists() {
+            return p.into();
+        }
+    }
+    panic!(
+        "mosquitto not found: install the Debian packages mosquitto and mosquitto-clients (.ci/test does)"
+    );
+}
+
+/// A mosquitto process, killed on drop.
+pub struct Broker {
+    child: Option<Child>,
+    pub port: u16,
+    dir: tempfile::TempDir,
+}
+
+impl Broker {
+    pub fn start_on(port: u16) -> Broker {
+        let dir = tempfile::tempdir().unwrap();
+        let conf = dir.path().join("mosquitto.conf");
+        std::fs::write(
+            &conf,
+            format!("listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\n"),
+        )
+        .unwrap();
+        let log = File::create(dir.path().join("mosquitto.log")).unwrap();
+        let child = Command::new(mosquitto_binary())
+            .arg("-c")
+            .arg(&conf)
+            .stdin(Stdio::null())
+            .stdout(log.try_clone().unwrap())
+            .stderr(log)
+            .spawn()
+            .expect("spawn mosquitto");
+        let b = Broker { child: Some(child), port, dir };
+        wait_for("mosquitto listening", Duration::from_secs(10), || {
+            TcpStream::connect(("127.0.0.1", port)).is_ok()
+        });
+        b
+    }
+
+    pub fn start() -> Broker {
+        Broker::start_on(free_port())
+    }
+
+    pub fn url(&self) -> String {
+        format!("mqtt://127.0.0.1:{}", self.port)
+    }
+
+    pub fn kill(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+impl Drop for Broker {
+    fn drop(&mut self) {
+        self.kill();
+    }
+}
+
+/// One message as a subscriber saw it.
+#[derive(Clone, Debug)]
+pub struct Msg {
+    pub topic: String,
+    pub retained: bool,
+    pub payload: String,
+}
+
+impl Msg {
+    pub fn json(&self) -> Value {
+        serde_json::from_str(&self.payload)
+            .unwrap_or_else(|e| panic!("{}: {e}: {}", self.topic, self.payload))
+    }
+}
+
+/// `mosquitto_sub` on `<prefix>/#`, recording into a file.
+pub struct Recorder {
+    child: Child,
+    file: PathBuf,
+    _dir: tempfile::TempDir,
+}
+
+impl Recorder {
+    pub fn start(port: u16) -> Recorder {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("messages.txt");
+        let out = File::create(&file).unwrap();
+        let child = Command::new("mosquitto_sub")
+            .args(["-h", "127.0.0.1", "-p", &port.to_string(), "-q", "1", "-t", &format!("{PREFIX}/#")])
+            .args(["-F", "%r %t %p"])
+            .stdout(out)
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("spawn mosquitto_sub (Debian package mosquitto-clients)");
+        std::thread::sleep(Duration::from_millis(300));
+        Recorder { child, file, _dir: dir }
+    }
+
+    pub fn messages(&self) -> Vec<Msg> {
+        let text = std::fs::read_to_string(&self.file).unwrap_or_default();
+        text.lines()
+            .filter_map(|l| {
+                let (r, rest) = l.split_once(' ')?;
+                let (topic, payload) = rest.split_once(' ').unwrap_or((rest, ""));
+                Some(Msg { topic: topic.to_string(), retained: r == "1", payload: payload.to_string() })
+            })
+            .collect()
+    }
+
+    pub fn on(&self, suffix: &str) -> Vec<Msg> {
+        let t = format!("{PREFIX}/{suffix}");
+        self.messages().into_iter().filter(|m| m.topic == t).collect()
+    }
+
+    /// Waits until a message on `suffix` satisfies `f`; returns it.
+    pub fn wait(&self, what: &str, suffix: &str, f: impl Fn(&Msg) -> bool) -> Msg {
+        let mut found = None;
+        wait_for(what, WAIT, || {
+            found = self.on(suffix).into_iter().find(|m| f(m));
+            found.is_some()
+        });
+        found.unwrap()
+    }
+
+    pub fn events(&self, kind: &str) -> Vec<Value> {
+        self.on("events").iter().map(Msg::json).filter(|v| v["kind"] == kind).collect()
+    }
+}
+
+impl Drop for Recorder {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Polls `f` every 100 ms until it is true; panics after `limit`.
+pub fn wait_for(what: &str, limit: Duration, mut f: impl FnMut() -> bool) {
+    let t = Instant::now();
+    while !f() {
+        assert!(t.elapsed() < limit, "{what}: not within {limit:?}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+pub fn wheatd() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_wheatd"));
+    c.env("RUST_LOG", "info").stdin(Stdio::null());
+    c
+}
+
+/// A `tiny` simulated rig config under `root` for broker `url`, `capture` appended.
+pub fn write_config(root: &Path, url: &str, extra: &str) -> PathBuf {
+    let mut text = wheat3dgs::daemon::demo::simulated_config_toml(
+        wheat3dgs::sim::Preset::Tiny,
+        5,
+        &root.join("store"),
+        url,
+    );
+    text.push('\n');
+    text.push_str(extra);
+    let path = root.join("wheatd.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+/// `[capture]` with short timeouts (the mocks run on the real clock).
+pub const FAST_CAPTURE: &str = "[capture]\ntimeout_ms = 300\nretries = 2\nmin_cameras = 9\noffline_after_s = 1.0\nreconnect_min_s = 0.2\nreconnect_max_s = 1.0\n";
+
+/// Replaces the `[schedule]` of a config with one whose last start was a minute ago (UTC)
+/// and whose window is open for three more hours: `wheatd run` catches it up at once.
+pub fn catch_up_now(config: &Path) {
+    let now = time::OffsetDateTime::now_utc() - time::Duration::minutes(1);
+    let end = now + time::Duration::hours(3);
+    let text = std::fs::read_to_string(config).unwrap();
+    let text = text.replace(
+        "[schedule]\ncron = \"0 22 * * *\"\ntimezone = \"UTC\"\nwindow_end = \"05:00\"",
+        &format!(
+            "[schedule]\ncron = \"{} {} * * *\"\ntimezone = \"UTC\"\nwindow_end = \"{:02}:{:02}\"",
+            now.minute(),
+            now.hour(),
+            end.hour(),
+            end.minute()
+        ),
+    );
+    std::fs::write(config, text).unwrap();
+}
+
+/// The daemon's state database.
+pub fn state_db(root: &Path) -> rusqlite::Connection {
+    rusqlite::Connection::open(root.join("store/state/wheatd.sqlite")).unwrap()
+}
+
+/// Checks a summary payload against the contract: every key, the plot's six rows with their
+/// genotypes, a finite held-out PSNR, and plausible traits wherever a row has measured heads.
+///
+/// Heads are not required: on the 160 px `tiny` preset with a few hundred training steps the
+/// pipeline finds no instances yet (it reports the warning "no wheat heads were found").
+pub fn check_summary(v: &Value) {
+    assert_eq!(v["schema"], "wheat3dgs.plot-summary/1");
+    for key in [
+        "msg_id",
+        "scan_id",
+        "plot_id",
+        "captured_at",
+        "n_views",
+        "n_heads",
+        "rows",
+        "anova",
+        "quality",
+        "warnings",
+    ] {
+        assert!(v.get(key).is_some(), "summary lacks {key}: {v}");
+    }
+    let msg_id = v["msg_id"].as_str().unwrap();
+    assert_eq!(
+        msg_id,
+        format!("sim-rig:{}:{}", v["scan_id"].as_str().unwrap(), v["plot_id"].as_str().unwrap())
+    );
+    let rows = v["rows"].as_array().expect("rows");
+    let genotypes: Vec<&str> = rows.iter().filter_map(|r| r["genotype"].as_str()).collect();
+    assert_eq!(genotypes, ["G01", "G02", "G03", "G04", "G05", "G06"], "{v}");
+    let psnr = v["quality"]["psnr"].as_f64().expect("held-out PSNR");
+    assert!(psnr.is_finite() && psnr > 5.0, "PSNR {psnr}");
+    let mut heads = 0;
+    for r in rows {
+        heads += r["n_heads"].as_u64().unwrap();
+        if let Some(l) = r["length_cm"]["mean"].as_f64() {
+            // Simulated wheat heads are 4..15 cm long (sim genotypes); generous bounds.
+            assert!((1.0..30.0).contains(&l), "implausible length {l} cm in {r}");
+        }
+        if let Some(w) = r["width_cm"]["mean"].as_f64() {
+            assert!((0.2..5.0).contains(&w), "implausible width {w} cm in {r}");
+        }
+    }
+    assert_eq!(v["n_heads"].as_u64(), Some(heads), "n_heads is the sum of the rows'");
+}

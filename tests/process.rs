@@ -1,0 +1,247 @@
+//! `wheatd process`: the whole pipeline on the simulator's `tiny` preset — every contract file
+//! of the result folder (DESIGN.md §4), the summary schema, plausibility against ground truth,
+//! resumability (a stage whose outputs are intact is not redone) and bad input.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+use wheat3dgs::pipeline::{self, ProcessOptions, ProcessOutcome, Stage, StageStatus};
+use wheat3dgs::publish::PlotSummary;
+use wheat3dgs::sim::Preset;
+
+/// Training steps of the test runs: short, so the whole pipeline runs in seconds.
+const STEPS: u64 = 200;
+
+fn tmp_root() -> &'static Path {
+    static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();
+    DIR.get_or_init(|| tempfile::tempdir().unwrap()).path()
+}
+
+/// The `tiny` dataset (seed 1), simulated once per test binary.
+fn tiny() -> &'static Path {
+    static P: OnceLock<PathBuf> = OnceLock::new();
+    P.get_or_init(|| {
+        let p = tmp_root().join("tiny");
+        wheat3dgs::sim::write_dataset(Preset::Tiny, 1, &p).unwrap();
+        p
+    })
+}
+
+fn opts() -> ProcessOptions {
+    let mut o = ProcessOptions::new(STEPS, 1);
+    o.scan_id = Some("scan-1".into());
+    o.captured_at = Some(time::macros::datetime!(2026-06-01 22:00 UTC));
+    o.rig_id = "test-rig".into();
+    o
+}
+
+/// One full run on `tiny` (shared by the tests that only read it) into `result`.
+fn first_run() -> &'static (PathBuf, ProcessOutcome) {
+    static R: OnceLock<(PathBuf, ProcessOutcome)> = OnceLock::new();
+    R.get_or_init(|| {
+        let out = tmp_root().join("result");
+        let o = pipeline::process(tiny(), &out, &opts()).unwrap();
+        (out, o)
+    })
+}
+
+fn statuses(o: &ProcessOutcome) -> Vec<(Stage, StageStatus)> {
+    o.stages.iter().map(|s| (s.stage, s.status)).collect()
+}
+
+#[test]
+fn process_on_tiny_writes_every_contract_file() {
+    let (out, o) = first_run();
+    assert!(o.stages.iter().all(|s| s.status == StageStatus::Ran), "{:?}", statuses(o));
+    assert_eq!(o.stages.len(), Stage::ALL.len());
+    for f in ["gaussians.ply", "heads.csv", "rows.csv", "summary.json", "metrics.json", "report.html"] {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+    // heads/<id>.ply: one per head of heads.csv.
+    let heads = wheat3dgs::store::heads::read_heads_csv(out.join("heads.csv")).unwrap();
+    for h in &heads {
+        assert!(out.join("heads").join(format!("{}.ply", h.id)).is_file(), "head {} cloud", h.id);
+        assert!(h.n_views >= 1, "head {} has n_views {}", h.id, h.n_views);
+    }
+    let n_ply = std::fs::read_dir(out.join("heads")).unwrap().count();
+    assert_eq!(n_ply, heads.len());
+    // gaussians.ply carries the instance labels.
+    let ply = wheat3dgs::splat::ply::load_ply(out.join("gaussians.ply")).unwrap();
+    let inst = ply.instances.expect("instance property");
+    assert_eq!(inst.labels.len(), ply.gaussians.len());
+    assert_eq!(inst.labels.iter().any(|&l| l != 0), !heads.is_empty());
+
+    // summary.json parses with the schema and matches what process returned.
+    let s = PlotSummary::from_json(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(s, o.summary);
+    assert_eq!(s.schema, "wheat3dgs.plot-summary/1");
+    assert_eq!(s.msg_id, format!("test-rig:scan-1:{}", s.plot_id));
+    assert_eq!(s.scan_id, "scan-1");
+    assert_eq!(s.n_views, 36);
+    assert_eq!(s.quality.views_used, 30);
+    assert!(s.quality.psnr.is_some_and(|p| p > 15.0), "PSNR {:?}", s.quality.psnr);
+    let plot = wheat3dgs::store::plot::PlotInfo::read(tiny().join("plot.json")).unwrap();
+    assert_eq!(s.rows.len(), plot.rows.len(), "every row of plot.json is listed");
+    assert_eq!(s.n_heads, heads.iter().filter(|h| h.length_cm.is_some()).count());
+
+    // metrics.json: NVS on the six held-out views, every stage before it timed.
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(m["schema"], "wheat3dgs.metrics/1");
+    assert_eq!(m["nvs"]["views"].as_array().unwrap().len(), 6);
+    let stages: Vec<&str> =
+        m["timings"].as_array().unwrap().iter().map(|t| t["stage"].as_str().unwrap()).collect();
+    assert_eq!(stages, ["detect", "train", "segment", "traits", "summary"]);
+    assert!(m["accuracy"]["traits"]["traits"].as_array().is_some_and(|t| t.len() == 3));
+}
+
+/// Plausibility against the simulator's ground truth. Measured on `tiny` seed 1 with 200 CPU
+/// steps (8 300 Gaussians, held-out PSNR 26.0 dB): the classical detector finds 59 instances
+/// in 36 views of 160 x 121 px (17 true positives against gt/masks), and the 3D stage finds no
+/// head — even from the ground-truth masks (`--gt-masks`): a model this short does not
+/// reconstruct heads a few pixels wide. Trait accuracy is therefore measured on `small` with
+/// longer training (the figures in the report), not here; this test checks that the
+/// accuracy section is computed against the right ground truth and that the counts agree
+/// with each other.
+#[test]
+fn heads_and_accuracy_are_consistent_with_ground_truth() {
+    let (_, o) = first_run();
+    let a = o.metrics.accuracy.as_ref().expect("simulated dataset: accuracy against gt");
+    eprintln!(
+        "heads {} (gt {}, {:?} seen), matched {}; detection {:?}",
+        a.heads,
+        a.gt_heads,
+        a.gt_heads_seen,
+        a.traits.pairs.len(),
+        a.detection
+    );
+    let gt = wheat3dgs::store::heads::read_heads_csv(tiny().join("gt/heads.csv")).unwrap();
+    assert_eq!(a.gt_heads, gt.len());
+    assert!(a.gt_heads_seen.is_some_and(|s| s >= 1 && s as usize <= gt.len()));
+    assert!(a.heads <= a.gt_heads, "{} heads for {} in gt", a.heads, a.gt_heads);
+    assert_eq!(a.traits.n_reference, gt.len());
+    assert_eq!(a.traits.n_estimate, a.heads);
+    assert_eq!(a.traits.pairs.len() + a.traits.unmatched_reference_ids.len(), gt.len());
+    // The detector was scored against gt/masks and found some true heads.
+    let d = a.detection.as_ref().expect("detector scored against gt/masks");
+    assert!(d["tp"].as_u64().is_some_and(|tp| tp > 0), "{d}");
+    // The held-out masks were evaluated (six held-out views with ground truth).
+    let m = a.masks.as_ref().unwrap_or_else(|| panic!("{:?}", a.masks_error));
+    assert_eq!(m.views.len(), 6);
+    // Lengths of matched heads, when there are any, are within a factor of two of the truth.
+    let len = a.traits.traits.iter().find(|t| t.trait_.column() == "length_cm").unwrap();
+    if let Some(mape) = len.all.per_instance.mape {
+        assert!(mape < 100.0, "length MAPE {mape} %");
+    }
+    // The summary says when no head was found.
+    let warned = o.summary.warnings.iter().any(|w| w.contains("no wheat heads"));
+    assert_eq!(warned, a.heads == 0, "{:?}", o.summary.warnings);
+}
+
+#[test]
+fn report_is_written_with_valid_pngs_it_links() {
+    let (out, _) = first_run();
+    let html = std::fs::read_to_string(out.join("report.html")).unwrap();
+    assert!(html.starts_with("<!DOCTYPE html>") && html.trim_end().ends_with("</html>"));
+    let links: Vec<&str> = html.split("src=\"").skip(1).map(|s| s.split('"').next().unwrap()).collect();
+    for want in ["report-rows.png", "report-gt.png", "report-timings.png", "report-heldout-p1_c11.png"] {
+        assert!(links.contains(&want), "{want} not linked: {links:?}");
+    }
+    for l in &links {
+        assert!(!l.contains('/') && !l.starts_with("http"), "link {l} is not a relative file");
+        let bytes = std::fs::read(out.join(l)).unwrap();
+        assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{l}");
+        image::load_from_memory(&bytes).unwrap();
+    }
+}
+
+/// Copies a result folder (files only, recursively).
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let p = e.path();
+        if p.is_dir() {
+            copy_dir(&p, &to.join(e.file_name()));
+        } else {
+            std::fs::copy(&p, to.join(e.file_name())).unwrap();
+        }
+    }
+}
+
+#[test]
+fn rerun_redoes_only_the_stage_whose_output_was_deleted() {
+    let (out, _) = first_run();
+    let copy = tmp_root().join("resume");
+    copy_dir(out, &copy);
+    let heads_before = std::fs::read(copy.join("heads.csv")).unwrap();
+    let summary_before = std::fs::read(copy.join("summary.json")).unwrap();
+
+    // Nothing changed: nothing is redone.
+    let o = pipeline::process(tiny(), &copy, &opts()).unwrap();
+    assert!(o.stages.iter().all(|s| s.status == StageStatus::Reused), "{:?}", statuses(&o));
+
+    // heads.csv deleted: only the trait stage runs; it writes the same bytes, so the stages
+    // after it (whose inputs are its outputs' checksums) are kept.
+    std::fs::remove_file(copy.join("heads.csv")).unwrap();
+    let o = pipeline::process(tiny(), &copy, &opts()).unwrap();
+    let ran: Vec<Stage> = o.stages.iter().filter(|s| s.status == StageStatus::Ran).map(|s| s.stage).collect();
+    assert_eq!(ran, [Stage::Traits], "{:?}", statuses(&o));
+    assert_eq!(std::fs::read(copy.join("heads.csv")).unwrap(), heads_before, "deterministic traits");
+
+    // A truncated report figure (a crash mid-write of a non-atomic writer): only the report.
+    std::fs::write(copy.join("report-rows.png"), b"").unwrap();
+    let o = pipeline::process(tiny(), &copy, &opts()).unwrap();
+    let ran: Vec<Stage> = o.stages.iter().filter(|s| s.status == StageStatus::Ran).map(|s| s.stage).collect();
+    assert_eq!(ran, [Stage::Report], "{:?}", statuses(&o));
+
+    // A different scan id changes the summary's inputs: summary, metrics and report are redone.
+    let mut other = opts();
+    other.scan_id = Some("scan-2".into());
+    let o = pipeline::process(tiny(), &copy, &other).unwrap();
+    let ran: Vec<Stage> = o.stages.iter().filter(|s| s.status == StageStatus::Ran).map(|s| s.stage).collect();
+    assert_eq!(ran, [Stage::Summary, Stage::Evaluate, Stage::Report], "{:?}", statuses(&o));
+    assert_eq!(o.summary.scan_id, "scan-2");
+    assert_ne!(std::fs::read(copy.join("summary.json")).unwrap(), summary_before);
+}
+
+#[test]
+fn same_seed_gives_the_same_result_bytes() {
+    let (out, _) = first_run();
+    let again = tmp_root().join("again");
+    let mut o = opts();
+    o.force = true;
+    pipeline::process(tiny(), &again, &o).unwrap();
+    for f in ["gaussians.ply", "heads.csv", "rows.csv", "summary.json", "segmentation.csv"] {
+        assert!(std::fs::read(out.join(f)).unwrap() == std::fs::read(again.join(f)).unwrap(), "{f} differs");
+    }
+}
+
+fn wheatd(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_wheatd")).args(args).env("RUST_LOG", "error").output().unwrap()
+}
+
+#[test]
+fn bad_datasets_and_flags_are_one_line_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("nope");
+    let e = pipeline::process(&missing, &dir.path().join("r"), &opts()).unwrap_err().to_string();
+    assert!(e.starts_with("dataset: ") && e.contains("nope") && e.contains("does not exist"), "{e}");
+    // A folder without a camera model.
+    let empty = dir.path().join("empty");
+    std::fs::create_dir_all(empty.join("images")).unwrap();
+    let e = pipeline::process(&empty, &dir.path().join("r"), &opts()).unwrap_err().to_string();
+    assert!(e.contains("sparse/0"), "{e}");
+
+    let o = wheatd(&["process", missing.to_str().unwrap(), "--out", dir.path().join("r").to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(err.contains("error: ") && err.contains("nope"), "{err}");
+
+    let o = wheatd(&["process", missing.to_str().unwrap(), "--out", "x", "--backend", "metal"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("--backend") && err.contains("metal"), "{err}");
+}
