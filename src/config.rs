@@ -68,6 +68,44 @@ pub struct Config {
     /// The simulated plot that `mock` cameras see (daemon module); absent: a test pattern.
     #[serde(default)]
     pub simulation: Option<SimulationConfig>,
+    #[serde(default)]
+    pub logging: LoggingConfig,
+}
+
+/// `[logging]`: what `wheatd run` / `scan` log. `RUST_LOG`, when set, overrides it.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LoggingConfig {
+    /// A `tracing` filter: a level (`error`, `warn`, `info`, `debug`, `trace`) or directives such as
+    /// `info,wheat3dgs::daemon=debug`.
+    #[serde(default = "default_log_level")]
+    pub level: String,
+}
+
+/// The filter used when neither `RUST_LOG` nor `[logging] level` says otherwise; the embedded demo
+/// broker's own logs (rumqttd) are off: a broker problem shows up as our client's errors anyway.
+pub const DEFAULT_LOG_FILTER: &str = "info,rumqttd=off";
+
+fn default_log_level() -> String {
+    DEFAULT_LOG_FILTER.to_string()
+}
+
+impl Default for LoggingConfig {
+    fn default() -> Self {
+        LoggingConfig { level: default_log_level() }
+    }
+}
+
+impl LoggingConfig {
+    /// The filter these settings describe, or why the directive string is not one.
+    pub fn filter(&self) -> Result<tracing_subscriber::EnvFilter, String> {
+        tracing_subscriber::EnvFilter::builder().parse(&self.level).map_err(|e| {
+            format!(
+                "expected a tracing filter such as \"info\" or \"info,wheat3dgs=debug\", found {:?} ({e})",
+                self.level
+            )
+        })
+    }
 }
 
 /// What the mock cameras of a simulated rig look at: `sim::Scene::generate(preset, seed)`.
@@ -408,6 +446,10 @@ impl Config {
     pub fn validate(&self) -> Vec<ConfigIssue> {
         let mut v = Vec::new();
         let mut push = |path: String, message: String| v.push(ConfigIssue { path, message });
+
+        if let Err(e) = self.logging.filter() {
+            push("logging.level".into(), e);
+        }
 
         if self.rig.id.is_empty()
             || !self.rig.id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')

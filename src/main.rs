@@ -320,15 +320,26 @@ enum EvalCommand {
 #[error("{0}")]
 struct UsageError(String);
 
+/// The log filter: `RUST_LOG` if set, else `[logging] level` of the config that `run` / `scan` are
+/// given (a config that does not load is reported by the command itself), else the default.
+fn log_filter(cli: &Cli) -> tracing_subscriber::EnvFilter {
+    if let Ok(f) = tracing_subscriber::EnvFilter::try_from_default_env() {
+        return f;
+    }
+    let config = match &cli.command {
+        Command::Run { config, .. } | Command::Scan { config, .. } => Some(config),
+        _ => None,
+    };
+    config
+        .and_then(|path| Config::load(path).ok())
+        .and_then(|cfg| cfg.logging.filter().ok())
+        .unwrap_or_else(|| tracing_subscriber::EnvFilter::new(wheat3dgs::config::DEFAULT_LOG_FILTER))
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    // Default level info; the embedded demo broker's own (rumqttd) logs are off unless RUST_LOG
-    // asks for them: a broker problem shows up as our client's connection errors anyway.
     tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "info,rumqttd=off".into()),
-        )
+        .with_env_filter(log_filter(&cli))
         .with_writer(std::io::stderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();

@@ -101,3 +101,26 @@ fn bad_scan_commands_are_rejected_with_events() {
     });
     assert!(code.unwrap().success());
 }
+
+/// Guards `[logging] level`: without RUST_LOG the config's filter decides what `scan` logs.
+#[test]
+fn the_configured_log_level_is_applied_when_rust_log_is_unset() {
+    let broker = Broker::start();
+    let run = |level: &str| {
+        let dir = tempfile::tempdir().unwrap();
+        let config = write_config(dir.path(), &broker.url(), &format!("[logging]\nlevel = \"{level}\"\n"));
+        // A scan refused for lack of disk: it logs its start and the refusal, then exits 1.
+        let text = std::fs::read_to_string(&config)
+            .unwrap()
+            .replace("min_free_gb = 0.0", "min_free_gb = 1000000000.0");
+        std::fs::write(&config, text).unwrap();
+        let out = wheatd().env_remove("RUST_LOG").args(["scan", "--config"]).arg(&config).output().unwrap();
+        assert_eq!(out.status.code(), Some(1), "{out:?}");
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let info = run("info");
+    assert!(info.contains(" INFO "), "info level shows INFO lines: {info}");
+    let error = run("error");
+    assert!(!error.contains(" INFO ") && !error.contains(" WARN "), "error level hides them: {error}");
+    assert!(error.lines().any(|l| l.starts_with("error: ")), "the one-line error stays: {error}");
+}
