@@ -135,9 +135,11 @@ pub struct StateDb {
     path: PathBuf,
 }
 
-/// Now as RFC 3339 UTC (milliseconds).
+/// Now as RFC 3339 UTC with exactly three fractional digits, so that the text sorts in time order
+/// (`ORDER BY created_at`): a variable-length fraction would put `…:00Z` after `…:00.005Z`.
 pub fn now_rfc3339() -> String {
-    jiff::Timestamp::now().round(jiff::Unit::Millisecond).unwrap_or(jiff::Timestamp::now()).to_string()
+    let now = jiff::Timestamp::now().round(jiff::Unit::Millisecond).unwrap_or(jiff::Timestamp::now());
+    format!("{now:.3}")
 }
 
 impl StateDb {
@@ -438,6 +440,16 @@ impl StateDb {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Guards the sort order of stored timestamps (a flaky retention test found it).
+    #[test]
+    fn timestamps_have_a_fixed_width_so_text_order_is_time_order() {
+        let a = now_rfc3339();
+        assert_eq!(a.len(), "2026-12-13T15:10:00.000Z".len(), "{a}");
+        assert!(a.ends_with('Z') && a.as_bytes()[19] == b'.', "{a}");
+        let t: jiff::Timestamp = a.parse().unwrap();
+        assert_eq!(format!("{t:.3}"), a);
+    }
 
     #[test]
     fn plot_scan_life_cycle_survives_reopening() {

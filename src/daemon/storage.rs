@@ -66,7 +66,8 @@ pub fn prune_raw(
                 && matches!(s.status, ScanStatus::Published | ScanStatus::Failed | ScanStatus::Refused)
         })
         .collect();
-    candidates.sort_by(|a, b| a.created_at.cmp(&b.created_at));
+    // Oldest first, by parsed time (text order is time order only for fixed-width timestamps).
+    candidates.sort_by_key(|s| (s.created_at.parse::<jiff::Timestamp>().ok(), s.scan_id.clone()));
     let mut raw_total: u64 = candidates.iter().map(|s| dir_bytes(&s.dataset.join("images"))).sum();
     let budget = raw_budget_gb.map(|g| (g * 1e9) as u64);
     let mut pruned = Vec::new();
