@@ -7,10 +7,8 @@
 //! packages `mosquitto` and `mosquitto-clients` (`.ci/test` installs them).
 
 use std::collections::HashMap;
-use std::fs::File;
-use std::net::{TcpListener, TcpStream};
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::path::Path;
+use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use rumqttc::{AsyncClient, Event, MqttOptions, Packet, QoS};
@@ -28,85 +26,9 @@ use wheat3dgs::store::heads::HeadRecord;
 const WAIT: Duration = Duration::from_secs(20);
 const RIG: &str = "rig1";
 
-fn mosquitto_binary() -> PathBuf {
-    for p in ["/usr/sbin/mosquitto", "/usr/bin/mosquitto", "/usr/local/sbin/mosquitto"] {
-        if Path::new(p).exists() {
-            return p.into();
-        }
-    }
-    panic!(
-        "mosquitto not found: install the Debian packages mosquitto and mosquitto-clients (.ci/test does)"
-    );
-}
-
-fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
-
-/// A mosquitto process on 127.0.0.1, killed on drop.
-struct Broker {
-    child: Option<Child>,
-    port: u16,
-    dir: tempfile::TempDir,
-}
-
-impl Broker {
-    fn start() -> Broker {
-        Broker::start_on(free_port())
-    }
-
-    fn start_on(port: u16) -> Broker {
-        let dir = tempfile::tempdir().unwrap();
-        let conf = dir.path().join("mosquitto.conf");
-        std::fs::write(
-            &conf,
-            format!("listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\nlog_dest stderr\n"),
-        )
-        .unwrap();
-        let log = File::create(dir.path().join("mosquitto.log")).unwrap();
-        let child = Command::new(mosquitto_binary())
-            .arg("-c")
-            .arg(&conf)
-            .stdin(Stdio::null())
-            .stdout(log.try_clone().unwrap())
-            .stderr(log)
-            .spawn()
-            .expect("spawn mosquitto");
-        let mut b = Broker { child: Some(child), port, dir };
-        for _ in 0..400 {
-            if TcpStream::connect(("127.0.0.1", port)).is_ok() {
-                return b;
-            }
-            if let Some(status) = b.child.as_mut().unwrap().try_wait().unwrap() {
-                panic!("mosquitto exited with {status}: {}", b.log());
-            }
-            std::thread::sleep(Duration::from_millis(25));
-        }
-        panic!("mosquitto did not listen on 127.0.0.1:{port} within 10 s: {}", b.log());
-    }
-
-    fn log(&self) -> String {
-        std::fs::read_to_string(self.dir.path().join("mosquitto.log")).unwrap_or_default()
-    }
-
-    fn url(&self) -> String {
-        format!("mqtt://127.0.0.1:{}", self.port)
-    }
-
-    /// SIGKILL: the broker vanishes without closing anything cleanly.
-    fn kill(&mut self) {
-        if let Some(mut c) = self.child.take() {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
-}
-
-impl Drop for Broker {
-    fn drop(&mut self) {
-        self.kill();
-    }
-}
+#[path = "broker/mod.rs"]
+mod broker;
+use broker::{free_port, Broker};
 
 /// A message as a subscriber sees it.
 #[derive(Clone, Debug)]

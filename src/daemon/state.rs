@@ -146,40 +146,14 @@ impl StateDb {
     /// Opens (creating if needed) the database at `path`.
     pub fn open(path: impl AsRef<Path>) -> Result<StateDb, DaemonError> {
         let path = path.as_ref().to_path_buf();
-        let err = |what: &str, e: &dyn std::fmt::Display| DaemonError::State {
-            path: path.clone(),
-            msg: format!("{what}: {e}"),
-        };
-        if let Some(dir) = path.parent() {
-            std::fs::create_dir_all(dir).map_err(|e| err("cannot create its folder", &e))?;
-        }
-        let conn = Connection::open(&path).map_err(|e| err("cannot open", &e))?;
-        conn.busy_timeout(std::time::Duration::from_secs(5))
-            .map_err(|e| err("cannot set busy timeout", &e))?;
-        let mode: String = conn
-            .pragma_update_and_check(None, "journal_mode", "WAL", |r| r.get(0))
-            .map_err(|e| err("cannot enable WAL", &e))?;
-        if !mode.eq_ignore_ascii_case("wal") {
-            return Err(err("cannot enable WAL journal mode, got", &mode));
-        }
-        conn.pragma_update(None, "synchronous", "FULL").map_err(|e| err("cannot set synchronous", &e))?;
-        let version: i64 = conn
-            .pragma_query_value(None, "user_version", |r| r.get(0))
-            .map_err(|e| err("cannot read", &e))?;
-        match version {
-            0 => conn
-                .execute_batch(&format!("BEGIN; {CREATE} PRAGMA user_version = {SCHEMA_VERSION}; COMMIT;"))
-                .map_err(|e| err("cannot create tables", &e))?,
-            SCHEMA_VERSION => {}
-            v => {
-                return Err(err(
-                    "unsupported schema version",
-                    &format!("{v}, this build reads {SCHEMA_VERSION}"),
-                ))
-            }
-        }
-        conn.query_row("SELECT count(*) FROM plot_scans", [], |r| r.get::<_, i64>(0))
-            .map_err(|e| err("not a wheatd state database", &e))?;
+        let conn = crate::store::sqlite::open_versioned(
+            &path,
+            CREATE,
+            SCHEMA_VERSION,
+            "plot_scans",
+            "a wheatd state database",
+        )
+        .map_err(|msg| DaemonError::State { path: path.clone(), msg })?;
         Ok(StateDb { conn, path })
     }
 

@@ -21,7 +21,6 @@
 //! publisher and a one-shot `wheatd scan` that only enqueues.
 
 use std::path::{Path, PathBuf};
-use std::time::Duration;
 
 use rusqlite::{params, Connection, OptionalExtension};
 
@@ -85,40 +84,14 @@ impl Outbox {
     /// Opens (creating it and its folder if needed) the outbox at `path`.
     pub fn open(path: impl AsRef<Path>) -> Result<Outbox> {
         let path = path.as_ref().to_path_buf();
-        let err = |op: &str, e: &dyn std::fmt::Display| PublishError::outbox(&path, format!("{op}: {e}"));
-        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir).map_err(|e| err("cannot create its folder", &e))?;
-        }
-        let conn = Connection::open(&path).map_err(|e| err("cannot open", &e))?;
-        conn.busy_timeout(Duration::from_secs(5)).map_err(|e| err("cannot set busy timeout", &e))?;
-        let mode: String = conn
-            .pragma_update_and_check(None, "journal_mode", "WAL", |r| r.get(0))
-            .map_err(|e| err("cannot open as SQLite database", &e))?;
-        if !mode.eq_ignore_ascii_case("wal") {
-            return Err(err("cannot enable WAL journal mode, got", &mode));
-        }
-        conn.pragma_update(None, "synchronous", "FULL").map_err(|e| err("cannot set synchronous", &e))?;
-        let version: i64 = conn
-            .pragma_query_value(None, "user_version", |r| r.get(0))
-            .map_err(|e| err("cannot read", &e))?;
-        match version {
-            0 => {
-                conn.execute_batch(&format!(
-                    "BEGIN; {CREATE} PRAGMA user_version = {SCHEMA_VERSION}; COMMIT;"
-                ))
-                .map_err(|e| err("cannot create the outbox table", &e))?;
-            }
-            SCHEMA_VERSION => {}
-            v => {
-                return Err(PublishError::outbox(
-                    &path,
-                    format!("schema version {v}, this build reads version {SCHEMA_VERSION}"),
-                ))
-            }
-        }
-        // A version-1 file written by someone else must still have the table.
-        conn.query_row("SELECT count(*) FROM outbox", [], |r| r.get::<_, i64>(0))
-            .map_err(|e| err("not an outbox database", &e))?;
+        let conn = crate::store::sqlite::open_versioned(
+            &path,
+            CREATE,
+            SCHEMA_VERSION,
+            "outbox",
+            "an outbox database",
+        )
+        .map_err(|msg| PublishError::outbox(&path, msg))?;
         Ok(Outbox { conn, path })
     }
 

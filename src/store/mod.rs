@@ -13,5 +13,6 @@ pub mod heads;
 pub mod masks;
 pub mod plot;
 pub mod ply;
+pub mod sqlite;
 
 pub use error::{Result, StoreError};

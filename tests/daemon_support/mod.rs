@@ -6,7 +6,6 @@
 #![allow(dead_code)]
 
 use std::fs::File;
-use std::net::{TcpListener, TcpStream};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -17,74 +16,10 @@ use serde_json::Value;
 pub const WAIT: Duration = Duration::from_secs(300);
 pub const PREFIX: &str = "wheat3dgs/sim-rig";
 
-pub fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
-
-fn mosquitto_binary() -> PathBuf {
-    for p in ["/usr/sbin/mosquitto", "/usr/bin/mosquitto", "/usr/local/sbin/mosquitto"] {
-        if Path::new(p).exists() {
-            return p.into();
-        }
-    }
-    panic!(
-        "mosquitto not found: install the Debian packages mosquitto and mosquitto-clients (.ci/test does)"
-    );
-}
-
-/// A mosquitto process, killed on drop.
-pub struct Broker {
-    child: Option<Child>,
-    pub port: u16,
-    dir: tempfile::TempDir,
-}
-
-impl Broker {
-    pub fn start_on(port: u16) -> Broker {
-        let dir = tempfile::tempdir().unwrap();
-        let conf = dir.path().join("mosquitto.conf");
-        std::fs::write(
-            &conf,
-            format!("listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\n"),
-        )
-        .unwrap();
-        let log = File::create(dir.path().join("mosquitto.log")).unwrap();
-        let child = Command::new(mosquitto_binary())
-            .arg("-c")
-            .arg(&conf)
-            .stdin(Stdio::null())
-            .stdout(log.try_clone().unwrap())
-            .stderr(log)
-            .spawn()
-            .expect("spawn mosquitto");
-        let b = Broker { child: Some(child), port, dir };
-        wait_for("mosquitto listening", Duration::from_secs(10), || {
-            TcpStream::connect(("127.0.0.1", port)).is_ok()
-        });
-        b
-    }
-
-    pub fn start() -> Broker {
-        Broker::start_on(free_port())
-    }
-
-    pub fn url(&self) -> String {
-        format!("mqtt://127.0.0.1:{}", self.port)
-    }
-
-    pub fn kill(&mut self) {
-        if let Some(mut c) = self.child.take() {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
-}
-
-impl Drop for Broker {
-    fn drop(&mut self) {
-        self.kill();
-    }
-}
+#[path = "../broker/mod.rs"]
+mod broker;
+#[allow(unused_imports)] // not every test file uses both
+pub use broker::{free_port, Broker};
 
 /// One message as a subscriber saw it.
 #[derive(Clone, Debug)]
