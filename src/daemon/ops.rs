@@ -12,12 +12,13 @@ use sd_notify::NotifyState;
 
 use super::DaemonError;
 use crate::config::MqttConfig;
+use crate::publish::Credentials;
 
 /// Name of the systemd credential holding the MQTT password.
 pub const PASSWORD_CREDENTIAL: &str = "mqtt-password";
 
 /// `(username, password)` for the broker, or `None` for anonymous access.
-pub fn load_credentials(cfg: &MqttConfig) -> Result<Option<(String, String)>, DaemonError> {
+pub fn load_credentials(cfg: &MqttConfig) -> Result<Option<Credentials>, DaemonError> {
     let from_env = std::env::var_os("CREDENTIALS_DIRECTORY")
         .map(|d| PathBuf::from(d).join(PASSWORD_CREDENTIAL))
         .filter(|p| p.exists());
@@ -39,7 +40,7 @@ pub fn load_credentials(cfg: &MqttConfig) -> Result<Option<(String, String)>, Da
             if pw.is_empty() {
                 return Err(DaemonError::Credentials(format!("the password file {} is empty", f.display())));
             }
-            Ok(Some((u.clone(), pw.to_string())))
+            Ok(Some(Credentials { username: u.clone(), password: pw.to_string() }))
         }
     }
 }
@@ -91,7 +92,10 @@ mod tests {
             password_file: Some(f.clone()),
             ..MqttConfig::default()
         };
-        assert_eq!(load_credentials(&cfg).unwrap(), Some(("rig".into(), "s3cret".into())));
+        let c = load_credentials(&cfg).unwrap().unwrap();
+        assert_eq!(c, Credentials { username: "rig".into(), password: "s3cret".into() });
+        let shown = format!("{c:?}");
+        assert!(shown.contains("rig") && !shown.contains("s3cret"), "Debug hides the password: {shown}");
         std::fs::write(&f, "\n").unwrap();
         assert!(load_credentials(&cfg).unwrap_err().to_string().contains("is empty"));
         cfg.password_file = Some(dir.path().join("missing"));

@@ -72,9 +72,25 @@ pub struct PublisherOptions {
     /// Valid `cmd/scan` commands waiting for the daemon (default 8); more are dropped with an
     /// event.
     pub command_capacity: usize,
-    /// `(username, password)` for the broker; `None`: anonymous. Never from the config file
+    /// Username and password for the broker; `None`: anonymous. Never from the config file
     /// (the daemon reads the password from a file or a systemd credential).
-    pub credentials: Option<(String, String)>,
+    pub credentials: Option<Credentials>,
+}
+
+/// Broker login. `Debug` never shows the password, so options and errors can be logged.
+#[derive(Clone, PartialEq, Eq)]
+pub struct Credentials {
+    pub username: String,
+    pub password: String,
+}
+
+impl std::fmt::Debug for Credentials {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Credentials")
+            .field("username", &self.username)
+            .field("password", &"<redacted>")
+            .finish()
+    }
 }
 
 impl PublisherOptions {
@@ -197,8 +213,8 @@ impl Publisher {
             .set_clean_session(true)
             .set_max_packet_size(MAX_INCOMING_PACKET, MAX_OUTGOING_PACKET)
             .set_last_will(LastWill::new(topics.status(), Status::Offline.as_str(), QoS::AtLeastOnce, true));
-        if let Some((user, password)) = &opts.credentials {
-            mo.set_credentials(user.clone(), password.clone());
+        if let Some(c) = &opts.credentials {
+            mo.set_credentials(c.username.clone(), c.password.clone());
         }
         #[cfg(feature = "mqtt-tls")]
         if opts.broker.tls {
