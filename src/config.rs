@@ -138,6 +138,8 @@ pub enum CameraBackend {
     Replay,
     /// GigE Vision / USB3 Vision camera through libaravis (`aravis` table; cargo feature `aravis`).
     Aravis,
+    /// UVC webcam or other Video4Linux2 capture device (`v4l2` table; cargo feature `v4l2`).
+    V4l2,
 }
 
 #[derive(Clone, Debug, Deserialize)]
@@ -161,6 +163,9 @@ pub struct CameraConfig {
     /// Device, sensor format, GigE packet size/delay, buffers, trigger: `aravis` backend only.
     #[serde(default)]
     pub aravis: Option<wheat3dgs_hal::aravis::AravisSettings>,
+    /// Device, payload format and size, frame rate, buffers, exposure mode: `v4l2` backend only.
+    #[serde(default)]
+    pub v4l2: Option<wheat3dgs_hal::v4l2::V4l2Settings>,
 }
 
 /// A rigid transform as a unit quaternion `(w, x, y, z)` and a translation in metres.
@@ -313,6 +318,11 @@ impl Default for CaptureConfig {
     }
 }
 
+/// Default of `pipeline.head_weight`: on `small` (500 steps, gt masks for the 3D stage) 4
+/// gave 25 measured heads against 21 unweighted, held-out mask IoU 0.213 against 0.160, at the
+/// same held-out PSNR (23.46 dB).
+pub const DEFAULT_HEAD_WEIGHT: f32 = 4.0;
+
 /// Splat training backend.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -341,6 +351,20 @@ pub struct PipelineConfig {
     pub reuse_masks: bool,
     /// Cleaning and trait extraction (`[pipeline.traits]`, reference defaults).
     pub traits: crate::phenotype::TraitParams,
+    /// A head's point cloud for trait extraction: `centres` (the reference: its Gaussian
+    /// centres), `splats` (points drawn from its Gaussians, for coarse reconstructions) or `auto`
+    /// (centres when the head has at least 4 × `traits.hdbscan_min_cluster_size` Gaussians).
+    pub head_cloud: crate::phenotype::HeadCloud,
+    /// Factor of the training loss gradient inside the detected head masks (1 = the
+    /// reference's unweighted loss); see `splat::train::weights`.
+    pub head_weight: f32,
+    /// Backend of the 3D segmentation's contribution accumulation: `cpu` (the reference, the
+    /// default) or `vulkan` (falls back to `cpu` with a warning without a device).
+    pub segment_backend: crate::segment3d::SegmentBackend,
+    /// Initial points of a dataset without sparse points (the rig's own scans): `stereo`
+    /// (plane-sweep stereo on the calibrated views) or `random` (the reference: seeded random
+    /// points in the plot bounds).
+    pub init_without_points: crate::splat::train::init::NoPointsInit,
 }
 
 impl Default for PipelineConfig {
@@ -355,6 +379,10 @@ impl Default for PipelineConfig {
             perceive: crate::perceive::PerceiveConfig::default(),
             reuse_masks: false,
             traits: crate::phenotype::TraitParams::default(),
+            head_cloud: crate::phenotype::HeadCloud::default(),
+            head_weight: DEFAULT_HEAD_WEIGHT,
+            segment_backend: crate::segment3d::SegmentBackend::Cpu,
+            init_without_points: crate::splat::train::init::NoPointsInit::Stereo,
         }
     }
 }
@@ -511,7 +539,7 @@ impl Config {
                         Some(_) => {}
                     }
                 }
-                CameraBackend::Aravis => {
+                CameraBackend::Aravis | CameraBackend::V4l2 => {
                     if c.faults.is_some() {
                         push(format!("{p}.faults"), "only for backend \"mock\"".into());
                     }

@@ -36,10 +36,16 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
-    /// Measure every per-head point cloud (`<id>.ply` or `<id>.txt` xyz, metres) of a folder.
+    /// Measure every per-head point cloud (`<id>.ply` or `<id>.txt` xyz, metres) of a folder, or
+    /// every head of a segmented `gaussians.ply` (its `instance` property).
     Traits {
-        /// Folder of per-head point clouds.
+        /// Folder of per-head point clouds, or a `gaussians.ply` with instance labels.
         heads_dir: PathBuf,
+        /// For a `gaussians.ply`: each head's cloud is its Gaussian centres (`centres`, the
+        /// reference), points drawn from its splats (`splats`), or `auto` (centres when there
+        /// are enough for the clustering).
+        #[arg(long, default_value = "auto", value_parser = ["auto", "centres", "splats"])]
+        head_cloud: String,
         /// Output `heads.csv`.
         #[arg(long)]
         out: PathBuf,
@@ -174,6 +180,13 @@ enum Command {
         /// Seed of the order in which masks are visited.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Backend of the contribution accumulation: cpu (the reference) or vulkan (without a
+        /// device it falls back to cpu with a warning).
+        #[arg(long, default_value = "cpu")]
+        backend: String,
+        /// Vulkan device for `--backend vulkan`: auto, an index or a name substring.
+        #[arg(long, default_value = "auto")]
+        device: String,
         /// Print segmentation.json instead of the summary.
         #[arg(long)]
         json: bool,
@@ -263,7 +276,7 @@ enum Command {
         /// The TOML config file.
         file: PathBuf,
     },
-    /// Discover and list cameras (Aravis), test-trigger each configured camera and print the
+    /// Discover and list cameras (Aravis, V4L2), test-trigger each configured camera and print the
     /// trigger-to-frame latency and the timestamp spread across cameras.
     Cameras {
         /// The TOML config file.
@@ -451,16 +464,38 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Train { dataset, out, steps, backend, device, max_gaussians, seed, image_cache_mb } => {
             train(&dataset, &out, steps, &backend, &device, max_gaussians, seed, image_cache_mb)
         }
-        Command::Traits { heads_dir, out, plot, rows, seed } => traits(&heads_dir, &out, plot, rows, seed),
+        Command::Traits { heads_dir, head_cloud, out, plot, rows, seed } => {
+            traits(&heads_dir, &head_cloud, &out, plot, rows, seed)
+        }
         Command::Eval { what: EvalCommand::Traits { pred, reference, match_by, tolerance_cm, json } } => {
             eval_traits(&pred, &reference, &match_by, tolerance_cm, json)
         }
         Command::Eval { what: EvalCommand::Masks { dataset, result, iou, json } } => {
             eval_masks(&dataset, &result, iou, json)
         }
-        Command::Segment { dataset, result, masks, criterion, threshold, background_bias, seed, json } => {
-            segment(&dataset, &result, &masks, &criterion, threshold, background_bias, seed, json)
-        }
+        Command::Segment {
+            dataset,
+            result,
+            masks,
+            criterion,
+            threshold,
+            background_bias,
+            seed,
+            backend,
+            device,
+            json,
+        } => segment(
+            &dataset,
+            &result,
+            &masks,
+            &criterion,
+            threshold,
+            background_bias,
+            seed,
+            &backend,
+            &device,
+            json,
+        ),
     }
 }
 
@@ -495,6 +530,7 @@ fn simulate(preset: &str, out: &std::path::Path, seed: u64) -> anyhow::Result<Ex
 
 fn traits(
     heads_dir: &Path,
+    head_cloud: &str,
     out: &Path,
     plot: Option<PathBuf>,
     rows: Option<PathBuf>,
@@ -506,7 +542,35 @@ fn traits(
     }
     let plot = plot.map(|p| wheat3dgs::store::plot::PlotInfo::read(&p)).transpose()?;
     let t = std::time::Instant::now();
-    let measured = batch::measure_folder(heads_dir, &TraitParams::default(), plot.as_ref(), seed)?;
+    let params = TraitParams::default();
+    let measured = if heads_dir.is_file() {
+        let cloud = match head_cloud {
+            "centres" => wheat3dgs::phenotype::HeadCloud::Centres,
+            "splats" => wheat3dgs::phenotype::HeadCloud::Splats,
+            _ => wheat3dgs::phenotype::HeadCloud::Auto,
+        };
+        let ply = wheat3dgs::splat::ply::load_ply(heads_dir)?;
+        let Some(inst) = ply.instances else {
+            anyhow::bail!(
+                "{}: expected an `instance` property (a model labelled by `wheatd segment`), found none",
+                heads_dir.display()
+            );
+        };
+        batch::measure_gaussian_heads(
+            &ply.gaussians,
+            &inst.labels,
+            cloud,
+            &params,
+            plot.as_ref(),
+            seed,
+            heads_dir,
+        )?
+        .into_iter()
+        .map(|(m, _)| m)
+        .collect()
+    } else {
+        batch::measure_folder(heads_dir, &params, plot.as_ref(), seed)?
+    };
     let records: Vec<_> = measured.iter().map(|m| m.record.clone()).collect();
     wheat3dgs::store::heads::write_heads_csv(out, &records)?;
     let ok = measured.iter().filter(|m| m.reason().is_none()).count();
@@ -723,12 +787,17 @@ fn segment(
     threshold: Option<f64>,
     background_bias: f32,
     seed: u64,
+    backend: &str,
+    device: &str,
     json: bool,
 ) -> anyhow::Result<ExitCode> {
-    use wheat3dgs::segment3d::{segment_result_dir, SegmentParams};
-    let params = SegmentParams::from_cli(masks, criterion, threshold, background_bias, seed)
+    use wheat3dgs::segment3d::{segment_result_dir_on, SegmentParams};
+    let mut params = SegmentParams::from_cli(masks, criterion, threshold, background_bias, seed)
         .map_err(|e| usage(e.to_string()))?;
-    let seg = segment_result_dir(dataset, result, &params)
+    params.backend = backend.parse().map_err(|e: wheat3dgs::segment3d::SegmentError| usage(e.to_string()))?;
+    let device: wheat3dgs::splat::vulkan::DeviceSelector =
+        device.parse().map_err(|e| usage(format!("--device: {e}")))?;
+    let seg = segment_result_dir_on(dataset, result, &params, &device)
         .with_context(|| format!("segmenting {} into {}", dataset.display(), result.display()))?;
     if json {
         println!("{}", serde_json::to_string_pretty(&seg.report())?);

@@ -25,7 +25,7 @@ fn demo() -> String {
 
 #[test]
 fn shipped_configs_pass() {
-    for f in ["demo.toml", "fip.toml"] {
+    for f in ["demo.toml", "fip.toml", "webcam.toml"] {
         let (code, out, err) = run_file(&Path::new(env!("CARGO_MANIFEST_DIR")).join("config").join(f));
         assert_eq!(code, 0, "{f}: {out}{err}");
         assert!(out.contains("ok (rig"), "{out}");

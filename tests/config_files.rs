@@ -66,3 +66,39 @@ fn fip_template_is_the_real_rig() {
         assert!(d1.cross(&d2).norm() < 1e-12, "positions must be collinear");
     }
 }
+
+/// `config/webcam.toml` describes one UVC webcam; the `v4l2` table is required for, and only
+/// allowed on, `backend = "v4l2"`, and its size must match the intrinsics.
+#[test]
+fn webcam_config_is_one_v4l2_camera_and_its_table_is_checked() {
+    let cfg = load("webcam.toml");
+    assert_eq!(cfg.rig.cameras.len(), 1);
+    let c = &cfg.rig.cameras[0];
+    assert_eq!(c.backend, CameraBackend::V4l2);
+    let s = wheat3dgs::cameras::v4l2_settings(c).expect("v4l2 table");
+    assert_eq!(s.device, "/dev/video0");
+    assert_eq!(s.size(), Some((c.intrinsics.width, c.intrinsics.height)), "size from the intrinsics");
+
+    let text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/webcam.toml"))
+        .expect("readable");
+    let line = text.lines().find(|l| l.starts_with("v4l2 = ")).expect("a v4l2 line");
+    let issues = |src: &str| -> Vec<String> {
+        Config::parse(src).expect("parses").validate().into_iter().map(|i| i.to_string()).collect()
+    };
+    let cases = [
+        (text.replace(line, ""), "rig.cameras[0].v4l2: required for backend \"v4l2\""),
+        (text.replace(line, "v4l2 = { buffers = 4 }"), "rig.cameras[0].v4l2.device: required"),
+        (
+            text.replace(line, "v4l2 = { device = \"/dev/video0\", width = 640, height = 480 }"),
+            "rig.cameras[0].v4l2.width: the frame size 640x480 must match intrinsics (1280x720)",
+        ),
+        (
+            text.replace("backend = \"v4l2\"", "backend = \"mock\""),
+            "rig.cameras[0].v4l2: only for backend \"v4l2\"",
+        ),
+    ];
+    for (src, want) in cases {
+        let got = issues(&src);
+        assert!(got.iter().any(|i| i.starts_with(want)), "{want:?} not in {got:?}");
+    }
+}

@@ -63,6 +63,52 @@ fn a_simulated_night_publishes_a_retained_summary() {
 }
 
 #[test]
+fn a_small_night_measures_plausible_traits_in_every_row() {
+    // The `small` plot (480x363 views, 120 heads, 20 per row) with 300 head-weighted training
+    // steps and detected masks: heads are found and measured on splat samples
+    // (`pipeline.head_cloud = auto`). Measured with `wheatd process` (release, seed 1, the same
+    // pipeline settings): 7 heads measured, length/width MAPE 27 %/30 % on the 5 matched to
+    // ground truth. Asserted: at least 3 heads, and traits of simulated wheat in every row that
+    // has any.
+    const MIN_HEADS: u64 = 3;
+    let broker = Broker::start();
+    let dir = tempfile::tempdir().unwrap();
+    let config =
+        write_preset_config(wheat3dgs::sim::Preset::Small, 1, dir.path(), &broker.url(), FAST_CAPTURE);
+    let text = std::fs::read_to_string(&config).unwrap();
+    let text = text.replace(
+        "[pipeline]\nsplat_backend = \"cpu\"\nsteps = 200\nmax_gaussians = 4000",
+        "[pipeline]\nsplat_backend = \"cpu\"\nsteps = 300\nmax_gaussians = 20000",
+    );
+    assert!(text.contains("steps = 300"), "the simulated config's [pipeline] changed: {text}");
+    std::fs::write(&config, text).unwrap();
+    let out = wheatd().args(["scan", "--config"]).arg(&config).output().unwrap();
+    assert!(out.status.success(), "wheatd scan failed: {}", String::from_utf8_lossy(&out.stderr));
+    let late = Recorder::start(broker.port);
+    let v = late.wait("retained summary", "plot/sim-small-1/summary", |m| m.retained).json();
+    check_summary(&v);
+    let n = v["n_heads"].as_u64().unwrap();
+    eprintln!("small night: {n} heads measured, held-out PSNR {}", v["quality"]["psnr"]);
+    assert!(n >= MIN_HEADS, "{n} heads measured, expected at least {MIN_HEADS}: {v}");
+    let mut rows_with_heads = 0;
+    for r in v["rows"].as_array().unwrap() {
+        if r["n_heads"].as_u64().unwrap() == 0 {
+            continue;
+        }
+        rows_with_heads += 1;
+        // The simulator's genotypes: mean head length 6.5-11.7 cm, width 0.9-1.7 cm, volume
+        // 2.9-14.4 cm3 (gt/sim.json); bounds allow the low-resolution estimate's error.
+        let l = r["length_cm"]["mean"].as_f64().unwrap();
+        let w = r["width_cm"]["mean"].as_f64().unwrap();
+        let vol = r["volume_cm3"]["mean"].as_f64().unwrap();
+        assert!((3.0..20.0).contains(&l), "length {l} cm in {r}");
+        assert!((0.4..4.0).contains(&w), "width {w} cm in {r}");
+        assert!((0.5..60.0).contains(&vol), "volume {vol} cm3 in {r}");
+    }
+    assert!(rows_with_heads >= 1, "{v}");
+}
+
+#[test]
 fn sigterm_stops_the_daemon_gracefully() {
     let broker = Broker::start();
     let dir = tempfile::tempdir().unwrap();

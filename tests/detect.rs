@@ -462,11 +462,13 @@ fn cli_classical_detect_is_deterministic_and_scored() {
     assert!(total > 0);
 }
 
-/// The classical detector on the `small` preset (seed 3, not one of the seeds its score weights
-/// were fitted on), all 36 views, against `gt/masks`: heads at least half visible must be found
-/// with mask IoU >= 0.5; predictions on less visible heads are ignored. Measured at this commit:
-/// precision 0.512, recall 0.142, mean IoU 0.678 (tp 547, fp 522, fn 3305); the thresholds
-/// below leave room for small changes of the simulator, not for a worse detector.
+/// The classical detector on the `small` preset (seed 3, not one of the seeds 0 and 2 its score
+/// weights were fitted on), all 36 views, against `gt/masks`: heads at least half visible must
+/// be found with mask IoU >= 0.5; predictions on less visible heads are ignored. Measured at this
+/// commit: precision 0.700, recall 0.212, mean IoU 0.677 (tp 817, fp 350, fn 3035); before the
+/// wider hue window, brighter cores and ten-feature score: precision 0.512, recall 0.142. The
+/// thresholds below leave room for small changes of the simulator (0.05 precision, 0.02 recall,
+/// 0.05 IoU), not for a worse detector.
 #[test]
 fn classical_detector_on_small_preset_meets_precision_and_recall() {
     let dir = tempfile::tempdir().unwrap();
@@ -479,7 +481,7 @@ fn classical_detector_on_small_preset_meets_precision_and_recall() {
     eprintln!("classical on small: precision {p:.3} recall {r:.3} mean IoU {iou:.3} ({s:?})");
     assert!(p >= PRECISION_MIN, "precision {p:.3} < {PRECISION_MIN} ({s:?})");
     assert!(r >= RECALL_MIN, "recall {r:.3} < {RECALL_MIN} ({s:?})");
-    assert!(iou >= 0.62, "mean IoU of matches {iou:.3} < 0.62");
+    assert!(iou >= IOU_MIN, "mean IoU of matches {iou:.3} < {IOU_MIN}");
     // The same protocol by hand on one view agrees with the report.
     let data = Dataset::open(&ds).unwrap();
     let v = &data.views[0].name;
@@ -494,8 +496,9 @@ fn classical_detector_on_small_preset_meets_precision_and_recall() {
 }
 
 /// Thresholds of the classical detector on `small` seed 3 (measured values in the test's doc).
-const PRECISION_MIN: f64 = 0.45;
-const RECALL_MIN: f64 = 0.12;
+const PRECISION_MIN: f64 = 0.65;
+const RECALL_MIN: f64 = 0.19;
+const IOU_MIN: f64 = 0.62;
 
 #[test]
 fn tiny_models_match_their_generator() {

@@ -555,15 +555,15 @@ fn end_to_end_on_small_with_ground_truth_masks() {
 
 /// End to end on `small` with the stand-in model and the masks of the classical detector
 /// (`wheatd detect`'s default, [`wheat3dgs::perceive::detect_dataset`]) as input, scored against
-/// the ground truth of the held-out views. The classical detector finds few heads on `small`
-/// (measured: 988 instances in 36 views, 420 of them matching one of 3 819 visible ground-truth
-/// masks: recall 0.11, precision 0.43), which bounds what the 3D stage can recover; what it
-/// does recover must be right.
+/// the ground truth of the held-out views. The classical detector misses shaded heads on `small`
+/// (measured: 1 422 instances in 36 views, 1 046 of them matching one of 3 819 visible
+/// ground-truth masks: recall 0.27, precision 0.74), which bounds what the 3D stage can recover;
+/// what it does recover must be right.
 ///
-/// Measured (association seed 0): 34 heads, 32 of them pure in 3D; held-out pixel precision
-/// 0.82, recall 0.22, F1 0.34; instance precision 0.86, recall 0.25; heads precision 0.91,
-/// recall 0.26, 1 merged. Asserted: pixel precision >= 0.7 and F1 >= 0.25, head precision >= 0.8
-/// and recall >= 0.15, >= 85 % of the heads pure.
+/// Measured (association seed 0): 51 heads, 47 of them pure in 3D; held-out pixel precision
+/// 0.86, recall 0.44, F1 0.58; instance precision 0.92, recall 0.40; heads precision 0.98,
+/// recall 0.42, 3 merged. Asserted: pixel precision >= 0.75 and F1 >= 0.45, head precision >= 0.9
+/// and recall >= 0.3, >= 85 % of the heads pure.
 #[test]
 fn end_to_end_on_small_with_detected_masks() {
     let root = sim_dataset(Preset::Small);
@@ -576,10 +576,17 @@ fn end_to_end_on_small_with_detected_masks() {
     let tmp = tempfile::tempdir().unwrap();
     let (seg, r, (_, _, pure, predicted)) =
         segment_and_score(&ds, &g, MaskSource::Detected, &tmp.path().join("result"));
+    eprintln!(
+        "{} heads ({pure} pure); pixel {:?}; instances {:?}; heads {:?}",
+        seg.heads.len(),
+        r.pixel,
+        r.instances,
+        r.heads
+    );
     assert_eq!(seg.params.masks, MaskSource::Detected);
     assert!(seg.stats.masks > 0);
-    assert!(r.pixel.precision >= 0.7 && r.pixel.f1 >= 0.25, "{:?}", r.pixel);
-    assert!(r.heads.precision >= 0.8 && r.heads.recall >= 0.15, "{:?}", r.heads);
+    assert!(r.pixel.precision >= 0.75 && r.pixel.f1 >= 0.45, "{:?}", r.pixel);
+    assert!(r.heads.precision >= 0.9 && r.heads.recall >= 0.3, "{:?}", r.heads);
     assert!(pure as f64 >= 0.85 * predicted as f64, "{pure} of {predicted} predicted heads pure");
 }
 

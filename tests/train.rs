@@ -130,6 +130,96 @@ fn cli_trains_with_the_vulkan_backend() {
 }
 
 #[test]
+fn head_weighted_training_reads_the_view_masks_and_rejects_masks_of_another_size() {
+    // A copy of `tiny` whose masks/ are the simulator's ground-truth masks.
+    let dir = tempfile::tempdir().unwrap();
+    let ds_dir = dir.path().join("tiny");
+    copy_dir(tiny(), &ds_dir);
+    copy_dir(&ds_dir.join("gt/masks"), &ds_dir.join("masks"));
+    let cfg = TrainConfig { seed: 1, head_weight: 4.0, ..TrainConfig::for_steps(20) };
+    let open = |cfg: &TrainConfig| {
+        let ds = Dataset::open(&ds_dir).unwrap();
+        let init = initial_gaussians(&ds, cfg).unwrap();
+        Trainer::new(ds, cfg.clone(), CpuBackend::new(init.gaussians, cfg.adam).unwrap())
+    };
+    let mut t = open(&cfg).unwrap();
+    assert_eq!(t.head_weighted_views(), 30, "every training view has masks");
+    t.run(|_| {}).unwrap();
+    assert!(t.recent_loss().is_finite());
+    // Unweighted (the reference): masks are not read.
+    let plain = open(&TrainConfig { head_weight: 1.0, ..cfg.clone() }).unwrap();
+    assert_eq!(plain.head_weighted_views(), 0);
+    // A mask file of another size than its view: an error naming the file and the sizes.
+    let path = ds_dir.join("masks/p1_c03.json");
+    let text = std::fs::read_to_string(&path).unwrap().replacen("\"width\": 160", "\"width\": 161", 1);
+    std::fs::write(&path, text).unwrap();
+    let err = match open(&cfg) {
+        Ok(_) => panic!("a 161-wide mask of a 160-wide view was accepted"),
+        Err(e) => e.to_string(),
+    };
+    assert!(err.contains("p1_c03.json") && err.contains("161") && !err.contains('\n'), "{err}");
+}
+
+#[test]
+fn stereo_initialisation_puts_points_on_the_surfaces_of_a_scan_without_sparse_points() {
+    use wheat3dgs::splat::train::init::{InitSource, NoPointsInit};
+    // `tiny` without its sparse points, as the rig's own scans are. Surface proxy: the
+    // simulator's sparse points (exact surface samples, ~1.5 cm apart). Measured: 6 280 stereo
+    // points, median distance to the nearest surface sample 2.7 cm (random box points: 8.0 cm;
+    // a 160 px view's pixel is ~4 mm at the canopy). Asserted: at least 1 000 points, median
+    // below 3.5 cm and below 1/2.5 of random's.
+    let dir = tempfile::tempdir().unwrap();
+    let ds_dir = dir.path().join("tiny");
+    copy_dir(tiny(), &ds_dir);
+    let surface: Vec<[f64; 3]> = Dataset::open(&ds_dir).unwrap().points3d.iter().map(|p| p.xyz).collect();
+    std::fs::write(ds_dir.join("sparse/0/points3D.txt"), "# no points\n").unwrap();
+    let ds = Dataset::open(&ds_dir).unwrap();
+    assert!(ds.points3d.is_empty());
+    let median_distance = |g: &wheat3dgs::splat::Gaussians| {
+        let mut d: Vec<f64> = g
+            .positions
+            .chunks_exact(3)
+            .map(|p| {
+                surface
+                    .iter()
+                    .map(|q| (0..3).map(|a| (f64::from(p[a]) - q[a]).powi(2)).sum::<f64>())
+                    .fold(f64::INFINITY, f64::min)
+                    .sqrt()
+            })
+            .collect();
+        d.sort_by(|a, b| a.total_cmp(b));
+        d[d.len() / 2]
+    };
+    let stereo_cfg =
+        TrainConfig { seed: 1, no_points_init: NoPointsInit::Stereo, ..TrainConfig::for_steps(10) };
+    let stereo = initial_gaussians(&ds, &stereo_cfg).unwrap();
+    assert_eq!(stereo.source, InitSource::Stereo);
+    let random_cfg =
+        TrainConfig { max_gaussians: Some(5000), no_points_init: NoPointsInit::Random, ..stereo_cfg.clone() };
+    let random = initial_gaussians(&ds, &random_cfg).unwrap();
+    assert_eq!(random.source, InitSource::Random);
+    let (ms, mr) = (median_distance(&stereo.gaussians), median_distance(&random.gaussians));
+    eprintln!("stereo: {} points, median distance {:.4} m; random: {:.4} m", stereo.gaussians.len(), ms, mr);
+    assert!(stereo.gaussians.len() >= 1000, "{} stereo points", stereo.gaussians.len());
+    assert!(ms < 0.035 && ms < mr / 2.5, "median distance to the surface: stereo {ms} m, random {mr} m");
+    // Seeded: the same points again.
+    assert_eq!(initial_gaussians(&ds, &stereo_cfg).unwrap().gaussians, stereo.gaussians);
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let target = to.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            copy_dir(&e.path(), &target);
+        } else {
+            std::fs::copy(e.path(), target).unwrap();
+        }
+    }
+}
+
+#[test]
 fn the_gaussian_budget_is_never_exceeded() {
     // 5 400 initial points, cap 6 000: the densification round at step 100 wants thousands more.
     let cfg = TrainConfig { seed: 2, max_gaussians: Some(6_000), ..TrainConfig::for_steps(150) };

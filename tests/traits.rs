@@ -106,3 +106,61 @@ fn bad_inputs_are_one_line_errors() {
     let o = wheatd(&["traits", s(&heads), "--out", s(&dir.path().join("h.csv")), "--rows", "r.csv"]);
     assert_eq!(o.status.code(), Some(2), "{}", String::from_utf8_lossy(&o.stderr));
 }
+
+#[test]
+fn traits_of_a_labelled_model_use_centres_or_splat_samples() {
+    use wheat3dgs::splat::ply::{save_ply, InstanceType, Instances};
+    use wheat3dgs::splat::{Gaussian, Gaussians};
+    // Two ground-truth heads of `tiny` as models: one 1 mm Gaussian per surface sample, labelled
+    // with the head's id, plus unlabelled ground.
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("ds");
+    write_dataset(Preset::Tiny, 5, &ds).unwrap();
+    let mut g = Gaussians::default();
+    let mut labels = Vec::new();
+    for id in [3u32, 8] {
+        let pts = wheat3dgs::store::ply::read_ply_points(ds.join(format!("gt/heads/{id}.ply"))).unwrap();
+        for p in pts {
+            g.push(&Gaussian {
+                position: p,
+                log_scale: [0.001f32.ln(); 3],
+                opacity_logit: 2.0,
+                ..Gaussian::default()
+            });
+            labels.push(id);
+        }
+    }
+    for i in 0..200 {
+        let x = i as f32 * 0.003;
+        g.push(&Gaussian { position: [x, 0.2, 0.0], log_scale: [0.01f32.ln(); 3], ..Gaussian::default() });
+        labels.push(0);
+    }
+    let model = dir.path().join("gaussians.ply");
+    save_ply(&model, &g, Some(&Instances { labels, ty: InstanceType::U32 })).unwrap();
+    let mut lengths = Vec::new();
+    for cloud in ["centres", "splats"] {
+        let out = dir.path().join(format!("{cloud}.csv"));
+        let o = wheatd(&["traits", s(&model), "--head-cloud", cloud, "--out", s(&out)]);
+        assert!(o.status.success(), "{cloud}: {}", String::from_utf8_lossy(&o.stderr));
+        let est = read_heads_csv(&out).unwrap();
+        assert_eq!(est.iter().map(|h| h.id).collect::<Vec<_>>(), [3, 8], "{cloud}");
+        lengths.push(est.iter().map(|h| h.length_cm.expect("measured")).collect::<Vec<_>>());
+    }
+    // Against the ground truth: the 1 000 centres come out short as in the test above (within
+    // 25 %); the 5 000 splat samples lose less to trimming and outlier removal (within 12 %).
+    let gt = read_heads_csv(ds.join("gt/heads.csv")).unwrap();
+    for (k, id) in [3u32, 8].iter().enumerate() {
+        let truth = gt.iter().find(|h| h.id == *id).unwrap().length_cm.unwrap();
+        let (c, sp) = (lengths[0][k], lengths[1][k]);
+        eprintln!("head {id}: length gt {truth:.2} cm, centres {c:.2}, splats {sp:.2}");
+        assert!((c - truth).abs() <= 0.25 * truth, "head {id}: centres {c} cm vs gt {truth}");
+        assert!((sp - truth).abs() <= 0.12 * truth, "head {id}: splats {sp} cm vs gt {truth}");
+    }
+    // A model without instance labels: one line saying what was expected.
+    let plain = dir.path().join("plain.ply");
+    save_ply(&plain, &g, None).unwrap();
+    let o = wheatd(&["traits", s(&plain), "--out", s(&dir.path().join("x.csv"))]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("expected an `instance` property") && err.trim().lines().count() == 1, "{err}");
+}

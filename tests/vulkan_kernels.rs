@@ -956,6 +956,58 @@ fn vulkan_backend_step_matches_the_cpu_backend() {
 }
 
 #[test]
+fn head_weighted_step_matches_the_cpu_backend_and_scales_masked_pixels() {
+    use std::sync::Arc;
+    use wheat3dgs::splat::train::weights::{HeadMask, PixelWeights};
+    use wheat3dgs::splat::train::{Backend, CpuBackend, VulkanBackend};
+    let Some(g) = gpu() else { return };
+    let (w, h) = (80u32, 64u32);
+    let cam = camera(w, h, 70.0, [0.6, -2.4, 1.2]);
+    let opts = RenderOptions { sh_degree: 1, ..Default::default() };
+    let (start, target) = perturbed_scene(112, 800, &cam, &opts);
+    // A seeded random mask over a quarter of the pixels (a word boundary straddles each row).
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let mut mask = HeadMask { width: w, height: h, bits: vec![0; (w * h).div_ceil(32) as usize] };
+    for word in mask.bits.iter_mut() {
+        *word = rng.gen::<u32>() & rng.gen::<u32>();
+    }
+    let weights = PixelWeights { mask: Arc::new(mask), weight: 4.0 };
+    let adam = AdamConfig::default();
+    let mut cpu = CpuBackend::new(start.clone(), adam).unwrap();
+    let mut vk = VulkanBackend::new(&g.ctx, start.clone(), adam).unwrap();
+    cpu.set_pixel_weights(Some(weights.clone()));
+    vk.set_pixel_weights(Some(weights.clone()));
+    let l_vk = vk.train_step(&cam, &opts, &target, LAMBDA_DSSIM, None).unwrap();
+    let l_cpu = cpu.train_step(&cam, &opts, &target, LAMBDA_DSSIM, None).unwrap();
+    // The reported loss stays the unweighted one (1e-4 relative).
+    assert!((l_vk - l_cpu).abs() <= 1e-4 * l_cpu, "loss {l_vk} vs {l_cpu}");
+    // Reference: the CPU backward of the unweighted loss gradient with masked pixels x 4.
+    let f = render::render(&start, &cam, &opts).unwrap();
+    let mut l = loss::loss_and_grad(f.image(), &target, w, h, LAMBDA_DSSIM).unwrap();
+    let unweighted = render::backward(&start, &cam, &opts, &f, &l.grad).unwrap();
+    wheat3dgs::splat::train::weights::apply(&mut l.grad, &weights);
+    let gw = render::backward(&start, &cam, &opts, &f, &l.grad).unwrap();
+    assert_ne!(gw.positions, unweighted.positions, "the weighting must change the gradients");
+    let gg = vk.renderer().grads().unwrap();
+    // Same tolerance as the unweighted step test: 1e-3 relative + 1e-3 of the buffer's largest
+    // magnitude on all but 0.5 % of the values.
+    for (name, a, b) in [
+        ("positions", &gg.positions, &gw.positions),
+        ("opacity_logits", &gg.opacity_logits, &gw.opacity_logits),
+        ("sh", &gg.sh, &gw.sh),
+        ("means2d", &gg.means2d, &gw.means2d),
+    ] {
+        let scale = max_abs(b);
+        let bad =
+            a.iter().zip(b.iter()).filter(|(x, y)| (*x - *y).abs() > 1e-3 * y.abs() + 1e-3 * scale).count();
+        assert!(bad as f64 <= 5e-3 * b.len() as f64, "{name}: {bad} of {} outside tolerance", b.len());
+    }
+    // A mask of another size than the camera is refused, not read out of bounds.
+    vk.set_pixel_weights(Some(PixelWeights { mask: Arc::new(HeadMask::empty(w, h + 1)), weight: 2.0 }));
+    assert!(vk.train_step(&cam, &opts, &target, LAMBDA_DSSIM, None).is_err());
+}
+
+#[test]
 fn vulkan_backend_replace_and_opacity_reset_keep_the_optimiser_state() {
     use wheat3dgs::splat::train::{Backend, VulkanBackend};
     let Some(g) = gpu() else { return };

@@ -2,8 +2,8 @@
 //! [`Rig`] traits the daemon drives, the [`Clock`] they run on, and the backends: fault-
 //! injecting [`mock`] devices for simulated nights and tests, and the [`replay`] camera that
 //! serves a recorded dataset; the [`aravis`] backend for GigE Vision / USB3 Vision cameras
-//! (device code behind the `aravis` cargo feature) and the [`v4l2`] frame decoding and
-//! bookkeeping for UVC cameras.
+//! (device code behind the `aravis` cargo feature) and the [`v4l2`] backend for UVC webcams
+//! (device code behind the `v4l2` cargo feature).
 //!
 //! Only this crate touches hardware; it knows nothing of the pipeline.
 

@@ -1,5 +1,5 @@
 //! Cameras as configured: opening one from its `[[rig.cameras]]` entry ([`open_camera`],
-//! including the Aravis backend when built with the `aravis` feature), synchronized capture
+//! including the Aravis and V4L2 backends when built with the `aravis` / `v4l2` features), synchronized capture
 //! of many cameras ([`capture_synchronized`]: arm all, trigger all, grab all, record the spread
 //! of their timestamps), and `wheatd cameras` ([`cameras_command`]: discovery, listing and a
 //! test-trigger of every configured camera with latency and spread figures).
@@ -72,8 +72,8 @@ pub fn capture_synchronized(
 }
 
 /// The camera `c` of the config, opened on `clock`: `mock` cameras show a test pattern here
-/// (the daemon gives them the simulator instead), `replay` serves its dataset, `aravis` opens
-/// the device (needs the `aravis` cargo feature).
+/// (the daemon gives them the simulator instead), `replay` serves its dataset, `aravis` and
+/// `v4l2` open the device (need the `aravis` / `v4l2` cargo features).
 pub fn open_camera(c: &CameraConfig, clock: Arc<dyn Clock>) -> Result<Box<dyn Camera>, HalError> {
     match c.backend {
         CameraBackend::Mock => {
@@ -94,7 +94,37 @@ pub fn open_camera(c: &CameraConfig, clock: Arc<dyn Clock>) -> Result<Box<dyn Ca
             Ok(Box::new(ReplayCamera::from_dataset(dir, c.number, clock)?))
         }
         CameraBackend::Aravis => open_aravis(c, clock),
+        CameraBackend::V4l2 => open_v4l2(c, clock),
     }
+}
+
+/// The `v4l2` table of camera `c`, with the frame size taken from its intrinsics when the
+/// table sets none.
+pub fn v4l2_settings(c: &CameraConfig) -> Result<wheat3dgs_hal::v4l2::V4l2Settings, HalError> {
+    let mut s = c.v4l2.clone().ok_or_else(|| {
+        HalError::invalid_config(format!("camera {}: backend \"v4l2\" needs a `v4l2` table", c.number))
+    })?;
+    if s.size().is_none() {
+        s.width = Some(c.intrinsics.width);
+        s.height = Some(c.intrinsics.height);
+    }
+    Ok(s)
+}
+
+/// Opens a V4L2 camera (UVC webcam) from its config entry (`v4l2` table).
+#[cfg(feature = "v4l2")]
+pub fn open_v4l2(c: &CameraConfig, clock: Arc<dyn Clock>) -> Result<Box<dyn Camera>, HalError> {
+    let settings = v4l2_settings(c)?;
+    Ok(Box::new(wheat3dgs_hal::v4l2::V4l2Camera::open(&camera_id(c.number), &settings, clock)?))
+}
+
+/// Opens a V4L2 camera from its config entry; this build has no V4L2 support.
+#[cfg(not(feature = "v4l2"))]
+pub fn open_v4l2(c: &CameraConfig, _clock: Arc<dyn Clock>) -> Result<Box<dyn Camera>, HalError> {
+    Err(HalError::not_supported(format!(
+        "camera {}: backend \"v4l2\" needs wheatd built with the cargo feature `v4l2`",
+        c.number
+    )))
 }
 
 /// Opens an Aravis camera from its config entry (`aravis` table, serial).
@@ -140,6 +170,27 @@ pub fn validate_camera_hardware(
         (Some(_), false) => push(format!("{p}.aravis"), "only for backend \"aravis\"".into()),
         (Some(a), true) => push_issues(&format!("{p}.aravis"), a.validate(), push),
         (None, _) => {}
+    }
+    match (&c.v4l2, c.backend == CameraBackend::V4l2) {
+        (Some(_), false) => push(format!("{p}.v4l2"), "only for backend \"v4l2\"".into()),
+        (Some(v), true) => {
+            push_issues(&format!("{p}.v4l2"), v.validate(), push);
+            let k = &c.intrinsics;
+            if v.size().is_some_and(|s| s != (k.width, k.height)) {
+                push(
+                    format!("{p}.v4l2.width"),
+                    format!(
+                        "the frame size {}x{} must match intrinsics ({}x{}); leave width and height out to use it",
+                        v.width.unwrap_or(0),
+                        v.height.unwrap_or(0),
+                        k.width,
+                        k.height
+                    ),
+                );
+            }
+        }
+        (None, true) => push(format!("{p}.v4l2"), "required for backend \"v4l2\" (at least `device`)".into()),
+        (None, false) => {}
     }
 }
 
@@ -258,8 +309,25 @@ pub fn cameras_command(cfg: &Config, triggers: u32) -> Result<CamerasReport, Hal
     Ok(report)
 }
 
-#[cfg(feature = "aravis")]
+/// Devices found by every backend built in: Aravis, then V4L2 nodes.
 fn discover_all() -> Result<Vec<wheat3dgs_hal::aravis::DeviceSummary>, HalError> {
+    let mut all = discover_aravis()?;
+    all.extend(discover_v4l2()?);
+    Ok(all)
+}
+
+#[cfg(feature = "v4l2")]
+fn discover_v4l2() -> Result<Vec<wheat3dgs_hal::aravis::DeviceSummary>, HalError> {
+    Ok(wheat3dgs_hal::v4l2::discover()?.iter().map(|d| d.to_device_summary()).collect())
+}
+
+#[cfg(not(feature = "v4l2"))]
+fn discover_v4l2() -> Result<Vec<wheat3dgs_hal::aravis::DeviceSummary>, HalError> {
+    Ok(Vec::new())
+}
+
+#[cfg(feature = "aravis")]
+fn discover_aravis() -> Result<Vec<wheat3dgs_hal::aravis::DeviceSummary>, HalError> {
     wheat3dgs_hal::aravis::discover()?
         .into_iter()
         .map(|d| {
@@ -270,7 +338,7 @@ fn discover_all() -> Result<Vec<wheat3dgs_hal::aravis::DeviceSummary>, HalError>
 }
 
 #[cfg(not(feature = "aravis"))]
-fn discover_all() -> Result<Vec<wheat3dgs_hal::aravis::DeviceSummary>, HalError> {
+fn discover_aravis() -> Result<Vec<wheat3dgs_hal::aravis::DeviceSummary>, HalError> {
     Ok(Vec::new())
 }
 
@@ -285,12 +353,22 @@ fn percentile(v: &[u64], q: f64) -> Option<u64> {
 /// The report as the text `wheatd cameras` prints.
 pub fn format_report(r: &CamerasReport) -> String {
     let mut s = String::new();
-    let aravis = cfg!(feature = "aravis");
+    let missing: Vec<&str> = [("aravis", cfg!(feature = "aravis")), ("v4l2", cfg!(feature = "v4l2"))]
+        .iter()
+        .filter(|(_, on)| !on)
+        .map(|(f, _)| *f)
+        .collect();
     let _ = writeln!(
         s,
         "discovered {} device(s){}",
         r.discovered.len(),
-        if aravis { "" } else { " (built without the `aravis` feature)" }
+        if missing.is_empty() {
+            String::new()
+        } else {
+            let names: Vec<String> = missing.iter().map(|f| format!("`{f}`")).collect();
+            let plural = if names.len() > 1 { "s" } else { "" };
+            format!(" (built without the {} feature{plural})", names.join(" and "))
+        }
     );
     for d in &r.discovered {
         let _ = writeln!(

@@ -148,6 +148,7 @@ impl Hardware {
                     Box::new(ReplayCamera::from_dataset(dir, c.number, clock.clone())?)
                 }
                 CameraBackend::Aravis => crate::cameras::open_aravis(c, clock.clone())?,
+                CameraBackend::V4l2 => crate::cameras::open_v4l2(c, clock.clone())?,
             };
             cameras.push(CameraSlot {
                 number: c.number,

@@ -1,13 +1,25 @@
-//! The model-free `classical` detector and segmenter: colour segmentation of pale, yellow-to-gold
-//! head pixels, region growing, object filtering by contrast and shape, and splitting of touching
-//! heads by a distance-transform watershed.
+//! The model-free `classical` detector and segmenter: colour segmentation of bright, pale
+//! straw-to-gold (also buff, red-brown and green-gold) head pixels, region growing, splitting of
+//! touching heads by a distance-transform watershed, and a logistic score of each region's
+//! colour, contrast and shape.
 //!
 //! Steps of [`ClassicalDetector`]:
+//! 0. **Working resolution**: a frame wider than `reference_width` (480 px, the `small`
+//!    preset's) is resized to that width (triangle filter) and steps 1–4 run there, so every
+//!    pixel-sized threshold, the growth, the 2-pixel contrast ring and the score's texture
+//!    feature mean the same on every frame size (same field of view assumed); the masks are
+//!    mapped back to the full frame by nearest neighbour ([`upsample_mask`]). On the `plot`
+//!    preset (1024 px) this raised precision from 0.55 to 0.82 over running at full resolution
+//!    (recall 0.35 to 0.25) and is four times faster; the masks are blockier (mean IoU 0.70).
 //! 1. **Core pixels**: HSV hue in `[hue_min, hue_max]` degrees, saturation in
-//!    `[sat_min, sat_max]`, value `>= core_value` (sRGB, 0..1): the sunlit, straw-to-gold part of a
-//!    head. Green leaves (hue > 70), reddish soil (hue < 35), grey stones (low saturation) and
-//!    shadows (low value) fail it. 8-connected components of fewer than `core_min_area`
-//!    pixels are dropped as noise.
+//!    `[sat_min, sat_max]`, value `>= core_value` (sRGB, 0..1): the sunlit part of a head. The
+//!    hue window (20–85 degrees) is wide on purpose: it admits red-brown chaff and buff heads
+//!    (hue 25–35, the soil's hue) and green-gold heads (hue up to ~80, next to senescent
+//!    leaves), so colour alone does not separate heads from soil and leaves; brightness does
+//!    most of the work (sunlit heads have about 1.5 times the albedo of soil and leaves) and
+//!    the score (step 4) the rest. Saturated green leaves (hue > 85), grey stones (low
+//!    saturation) and shadows (low value) fail it. 8-connected components of fewer than
+//!    `core_min_area` pixels are dropped as noise.
 //! 2. **Growing**: each core component grows for `grow_steps` one-pixel rings into neighbours
 //!    whose chromaticity `(r, g) / (r + g + b)` is within `grow_chroma_tol` of the component's
 //!    mean and whose value is at least `grow_value_frac` of its mean value — the shaded side of
@@ -16,16 +28,28 @@
 //!    `split_min_peak` pixels from the border and more than `split_min_separation` times the
 //!    smaller peak apart) is cut by a watershed of the distance transform seeded at the peaks:
 //!    two heads touching end to end or side by side become two instances.
-//! 4. **Filtering**: instances keep when their area is in `[min_area, max_area]`, their
-//!    elongation (ratio of the principal axes' standard deviations) is at most
-//!    `max_elongation` (leaf strips are longer), their mean value is at least `min_value`, and
-//!    their contrast (mean value minus the mean value of a 2-pixel ring around them) is at least
-//!    `min_contrast` (heads stand above the soil and leaves around them).
-//!    The score is a logistic function of `[ln area, ln elongation, mean hue, mean saturation,
-//!    mean value, contrast]` (`score_weights`, `score_bias`), whose weights were fitted by
-//!    logistic regression on the candidates of the `small` preset, seeds 0, 1 and 2, against
-//!    the ground truth; instances scoring below `min_score` are dropped. Areas are normalised to
-//!    a `reference_width`-wide frame (the `small` preset's 480 px).
+//! 4. **Filtering and score**: instances keep when their area is in `[min_area, max_area]` and
+//!    their elongation (ratio of the principal axes' standard deviations) is at most
+//!    `max_elongation` (leaf strips are longer). The score is a logistic function
+//!    ([`logistic_score`], `score_weights`, `score_bias`) of the ten `region_features`: area,
+//!    elongation, mean hue, saturation and value, contrast with a 2-pixel ring around the
+//!    region, largest value, mean chromaticity and the spread of the value (the spikelet
+//!    texture). The weights were fitted by logistic regression on the candidates of steps 1–3 of
+//!    the `small` preset, seeds 0 and 2 (all views; a candidate is positive when its mask IoU
+//!    with a ground-truth head is >= 0.5), so seeds 1 and 3 are held out; instances scoring
+//!    below `min_score` are dropped. Areas are normalised to a `reference_width`-wide frame (the
+//!    `small` preset's 480 px).
+//!
+//! Measured on the simulator (release build, all 36 views, heads at least half visible, a match
+//! at mask IoU 0.5 or more; see `tests/detect.rs`): `small` seed 1 precision 0.74, recall 0.27, mean IoU 0.70;
+//! seed 3 precision 0.70, recall 0.21; `plot` seed 1 precision 0.82, recall 0.25, mean IoU
+//! 0.70 (the version before gave recall 0.11–0.14 at precision 0.43–0.51 on `small` and
+//! precision 0.40, recall 0.23 on `plot`). What limits recall: about 40% of the required heads have fewer than
+//! four pixels as bright as `core_value` (shaded heads, heads lit only by the sky), so they never
+//! become a candidate; lowering `core_value` or adding cores by local contrast merges heads with
+//! the soil and leaves around them and loses more than it gains. Small heads (< 20 px) are
+//! rarely found, and a candidate's mask often covers only the sunlit half of its head (IoU <
+//! 0.5).
 //!
 //! The detector returns each instance's box and mask; [`ClassicalSegmenter`] uses those masks
 //! and, for boxes from another detector, segments the box with steps 1–2 and keeps the largest
@@ -34,10 +58,12 @@
 //! On real images: the thresholds and weights were chosen on the simulator (`sim` presets: heads in the
 //! palette straw, gold, green-gold, buff, red-brown, still-green over brown soil and green
 //! leaves, daylight). They assume daylight, an exposure where sunlit heads reach a value of
-//! about 0.55, and heads at least a few pixels wide. Green (unripe) heads, heads in deep shadow
-//! and heads the colour of the soil are missed; dry yellow leaf tips and pale stones can be
-//! false positives. Use the `yolov5-onnx` detector for real data; this one is a fallback that
-//! needs no model files and a baseline on the simulator.
+//! about 0.6 and soil stays below about 0.55, and heads at least a few pixels wide. Green
+//! (unripe) heads, heads in shadow and heads as dark as the soil are missed; dry yellow leaf
+//! tips, senescent leaves and pale stones in full sun can be false positives, and an
+//! over-exposed frame (sunlit soil above 0.58) floods the core. Use the `yolov5-onnx` detector
+//! for real data; this one is a fallback that needs no model files and a baseline on the
+//! simulator.
 
 use image::RgbImage;
 use rayon::prelude::*;
@@ -61,17 +87,17 @@ pub struct ClassicalConfig {
     pub grow_value_frac: f32,
     pub split_min_peak: f32,
     pub split_min_separation: f32,
+    /// Working width of the detector: wider frames are resized to it (module doc, step 0).
     /// Areas (`min_area`, `max_area`, the score's area) are in pixels of a frame this wide; a
-    /// frame of width `w` scales them by `(w / reference_width)^2` (same field of view assumed).
+    /// narrower frame of width `w` scales them by `(w / reference_width)^2` (same field of
+    /// view assumed).
     pub reference_width: u32,
     pub min_area: usize,
     pub max_area: usize,
     pub max_elongation: f32,
-    pub min_value: f32,
-    pub min_contrast: f32,
-    /// Weights of the instance score on `[ln area, ln elongation, mean hue (deg), mean
-    /// saturation, mean value, contrast]`.
-    pub score_weights: [f32; 6],
+    /// Weights of the instance score on the [`REGION_FEATURES`] features of a region (module doc,
+    /// step 4, in that order).
+    pub score_weights: [f32; REGION_FEATURES],
     pub score_bias: f32,
     /// Instances scoring below this are dropped.
     pub min_score: f32,
@@ -80,13 +106,13 @@ pub struct ClassicalConfig {
 impl Default for ClassicalConfig {
     fn default() -> Self {
         Self {
-            hue_min: 35.0,
-            hue_max: 70.0,
+            hue_min: 20.0,
+            hue_max: 85.0,
             sat_min: 0.12,
-            sat_max: 0.45,
-            core_value: 0.55,
+            sat_max: 0.5,
+            core_value: 0.58,
             core_min_area: 4,
-            grow_steps: 2,
+            grow_steps: 4,
             grow_chroma_tol: 0.015,
             grow_value_frac: 0.45,
             split_min_peak: 2.5,
@@ -95,11 +121,11 @@ impl Default for ClassicalConfig {
             min_area: 5,
             max_area: 4000,
             max_elongation: 12.0,
-            min_value: 0.5,
-            min_contrast: 0.05,
-            score_weights: [1.266, -0.036, 0.099, -13.521, 5.497, 20.041],
-            score_bias: -11.938,
-            min_score: 0.3,
+            score_weights: [
+                0.6485, 0.4375, 0.8635, 6.6895, 18.713, -1.6548, 12.7844, 184.2489, -480.7442, 47.8657,
+            ],
+            score_bias: 31.493,
+            min_score: 0.45,
         }
     }
 }
@@ -125,11 +151,7 @@ impl ClassicalConfig {
                 self.min_area, self.max_area
             ));
         }
-        for (k, v) in [
-            ("core_value", self.core_value),
-            ("grow_value_frac", self.grow_value_frac),
-            ("min_value", self.min_value),
-        ] {
+        for (k, v) in [("core_value", self.core_value), ("grow_value_frac", self.grow_value_frac)] {
             if !(0.0..=1.0).contains(&v) {
                 return Err(format!("classical.{k} must be in [0, 1], found {v}"));
             }
@@ -137,10 +159,13 @@ impl ClassicalConfig {
         if !(0.0..1.0).contains(&self.min_score) {
             return Err(format!("classical.min_score must be in [0, 1), found {}", self.min_score));
         }
-        if !(self.min_contrast > 0.0) || !(self.max_elongation >= 1.0) {
+        if !(self.max_elongation >= 1.0) {
+            return Err(format!("classical.max_elongation must be >= 1, found {}", self.max_elongation));
+        }
+        if let Some(k) = self.score_weights.iter().position(|w| !w.is_finite()) {
             return Err(format!(
-                "classical.min_contrast must be > 0 and classical.max_elongation >= 1, found {} and {}",
-                self.min_contrast, self.max_elongation
+                "classical.score_weights[{k}] must be finite, found {}",
+                self.score_weights[k]
             ));
         }
         Ok(())
@@ -443,6 +468,39 @@ fn local_mask(pixels: &[usize], w: usize) -> LocalMask {
     LocalMask { x: x0 as u32, y: y0 as u32, w: mw as u32, h: mh as u32, bits }
 }
 
+/// Maps a mask of a `from`-sized frame onto a `to`-sized frame of the same view: a pixel of
+/// `to` belongs to the mask when the `from` pixel under its centre does (nearest neighbour),
+/// cropped to the pixels set.
+pub fn upsample_mask(m: &LocalMask, from: (u32, u32), to: (u32, u32)) -> LocalMask {
+    let (sx, sy) = (f64::from(from.0) / f64::from(to.0), f64::from(from.1) / f64::from(to.1));
+    // Source column (row) under the centre of target column (row) `t`.
+    let src = |t: u32, s: f64, n: u32| (((f64::from(t) + 0.5) * s) as u32).min(n.saturating_sub(1));
+    let span = |lo: u32, len: u32, s: f64, n_to: u32| {
+        let a = ((f64::from(lo) / s).floor() as u32).saturating_sub(1);
+        let b = ((f64::from(lo + len) / s).ceil() as u32 + 1).min(n_to);
+        (a.min(b), b)
+    };
+    let (x0, x1) = span(m.x, m.w, sx, to.0);
+    let (y0, y1) = span(m.y, m.h, sy, to.1);
+    let inside = |x: u32, y: u32| {
+        let (u, v) = (src(x, sx, from.0), src(y, sy, from.1));
+        u >= m.x
+            && v >= m.y
+            && u < m.x + m.w
+            && v < m.y + m.h
+            && m.bits[((v - m.y) * m.w + (u - m.x)) as usize]
+    };
+    let pixels: Vec<usize> = (y0..y1)
+        .flat_map(|y| (x0..x1).map(move |x| (x, y)))
+        .filter(|&(x, y)| inside(x, y))
+        .map(|(x, y)| y as usize * to.0 as usize + x as usize)
+        .collect();
+    if pixels.is_empty() {
+        return LocalMask { x: x0, y: y0, w: 0, h: 0, bits: vec![] };
+    }
+    local_mask(&pixels, to.0 as usize)
+}
+
 /// Elongation: ratio of the standard deviations along the principal axes.
 fn elongation(pixels: &[usize], w: usize) -> f32 {
     let n = pixels.len() as f64;
@@ -502,6 +560,48 @@ fn contrast(f: &Features, pixels: &[usize]) -> (f32, f32) {
     let mean_in = (vin / pixels.len() as f64) as f32;
     let mean_ring = if nring > 0 { (vring / nring as f64) as f32 } else { mean_in };
     (mean_in, mean_in - mean_ring)
+}
+
+/// Number of region features the score weighs.
+pub const REGION_FEATURES: usize = 10;
+
+/// Features of one region, in the order of [`ClassicalConfig::score_weights`]: `[ln area (in
+/// reference-frame pixels: area / scale), ln elongation, mean hue (degrees), mean saturation,
+/// mean value, contrast (mean value minus the mean value of a 2-pixel ring around the region),
+/// largest value, mean r chromaticity, mean g chromaticity, standard deviation of the value]`.
+fn region_features(f: &Features, pixels: &[usize], scale: f32, elongation: f32) -> [f32; REGION_FEATURES] {
+    let n = pixels.len().max(1) as f64;
+    let mut s = [0f64; 6];
+    let mut vmax = 0f32;
+    for &i in pixels {
+        s[0] += f64::from(f.hue[i]);
+        s[1] += f64::from(f.sat[i]);
+        s[2] += f64::from(f.cr[i]);
+        s[3] += f64::from(f.cg[i]);
+        s[4] += f64::from(f.val[i]);
+        s[5] += f64::from(f.val[i]).powi(2);
+        vmax = vmax.max(f.val[i]);
+    }
+    let (v, con) = contrast(f, pixels);
+    let var = (s[5] / n - (s[4] / n).powi(2)).max(0.0);
+    [
+        (pixels.len() as f32 / scale).ln(),
+        elongation.ln(),
+        (s[0] / n) as f32,
+        (s[1] / n) as f32,
+        v,
+        con,
+        vmax,
+        (s[2] / n) as f32,
+        (s[3] / n) as f32,
+        var.sqrt() as f32,
+    ]
+}
+
+/// `1 / (1 + exp(-(bias + w . x)))`.
+pub fn logistic_score(x: &[f32; REGION_FEATURES], w: &[f32; REGION_FEATURES], bias: f32) -> f32 {
+    let z = bias + x.iter().zip(w).map(|(x, w)| x * w).sum::<f32>();
+    1.0 / (1.0 + (-z).exp())
 }
 
 /// Regions after steps 1–3 of the module doc (no filtering), restricted to `allowed` pixels.
@@ -573,7 +673,14 @@ impl Detector for ClassicalDetector {
 
     fn detect(&mut self, img: &RgbImage) -> Result<Vec<Detection>, PerceiveError> {
         let c = &self.cfg;
-        let f = Features::new(img);
+        // Frames wider than the reference are processed at the reference width (module doc).
+        let (fw, fh) = img.dimensions();
+        let reduced = (fw > c.reference_width).then(|| {
+            let h = ((f64::from(fh) * f64::from(c.reference_width) / f64::from(fw)).round() as u32).max(1);
+            image::imageops::resize(img, c.reference_width, h, image::imageops::FilterType::Triangle)
+        });
+        let work = reduced.as_ref().unwrap_or(img);
+        let f = Features::new(work);
         let mut regs = regions(&f, c, None, true);
         // par_bridge does not keep order: sort by first pixel for determinism.
         regs.sort_by_key(|r| r.pixels.iter().copied().min().unwrap_or(0));
@@ -586,20 +693,17 @@ impl Detector for ClassicalDetector {
                 if a < c.min_area as f32 || a > c.max_area as f32 || el > c.max_elongation {
                     return None;
                 }
-                let (v, con) = contrast(&f, &r.pixels);
-                if v < c.min_value || con < c.min_contrast {
-                    return None;
-                }
-                let n = r.pixels.len() as f32;
-                let hue = r.pixels.iter().map(|&i| f.hue[i]).sum::<f32>() / n;
-                let sat = r.pixels.iter().map(|&i| f.sat[i]).sum::<f32>() / n;
-                let x = [a.ln(), el.ln(), hue, sat, v, con];
-                let z = c.score_bias + x.iter().zip(&c.score_weights).map(|(x, w)| x * w).sum::<f32>();
-                let score = 1.0 / (1.0 + (-z).exp());
+                let x = region_features(&f, &r.pixels, scale, el);
+                let score = logistic_score(&x, &c.score_weights, c.score_bias);
                 if score < c.min_score {
                     return None;
                 }
                 let m = local_mask(&r.pixels, f.w);
+                let m =
+                    if reduced.is_some() { upsample_mask(&m, (f.w as u32, f.h as u32), (fw, fh)) } else { m };
+                if m.area() == 0 {
+                    return None;
+                }
                 let bbox = BBox::new(m.x as f32, m.y as f32, (m.x + m.w) as f32, (m.y + m.h) as f32);
                 Some(Detection { bbox, score, class: 0, mask: Some(m) })
             })
@@ -762,9 +866,88 @@ mod tests {
     }
 
     #[test]
+    fn region_features_hand_computed() {
+        // 6 x 5 grey frame (value 0.4) with a 2 x 2 block of (0.8, 0.8, 0.4) at x 2..4, y 1..3:
+        // hue 60, saturation 0.5, value 0.8, chromaticity (0.4, 0.4), no spread; every other
+        // pixel of the frame lies in its 2-pixel ring (value 0.4), so the contrast is 0.4.
+        let img = RgbImage::from_fn(6, 5, |x, y| {
+            if (2..4).contains(&x) && (1..3).contains(&y) {
+                Rgb([204, 204, 102])
+            } else {
+                Rgb([102, 102, 102])
+            }
+        });
+        let f = Features::new(&img);
+        let px = [8, 9, 14, 15];
+        assert!((elongation(&px, 6) - 1.0).abs() < 1e-6);
+        let x = region_features(&f, &px, 1.0, 1.0);
+        let e = [4f32.ln(), 0.0, 60.0, 0.5, 0.8, 0.4, 0.8, 0.4, 0.4, 0.0];
+        for (k, (g, e)) in x.iter().zip(&e).enumerate() {
+            assert!((g - e).abs() < 1e-4, "feature {k}: {g} vs {e}");
+        }
+        // The area is in reference-frame pixels: a frame twice as wide (scale 4) sees 4 px as 1.
+        assert!(region_features(&f, &px, 4.0, 1.0)[0].abs() < 1e-6);
+        // Half the block at value 0.4 instead: mean 0.6, spread 0.2, largest 0.8.
+        let img2 = RgbImage::from_fn(6, 5, |x, y| {
+            if (2..4).contains(&x) && y == 1 {
+                Rgb([204, 204, 102])
+            } else if (2..4).contains(&x) && y == 2 {
+                Rgb([102, 102, 51])
+            } else {
+                Rgb([102, 102, 102])
+            }
+        });
+        let x = region_features(&Features::new(&img2), &px, 1.0, 1.0);
+        assert!((x[4] - 0.6).abs() < 1e-4 && (x[6] - 0.8).abs() < 1e-4 && (x[9] - 0.2).abs() < 1e-4, "{x:?}");
+    }
+
+    #[test]
+    fn upsample_mask_hand_computed() {
+        // Integer factor: a 2 x 2 block at (1, 1) of a 4 x 4 frame is the 4 x 4 block at (2, 2)
+        // of an 8 x 8 frame.
+        let m = LocalMask { x: 1, y: 1, w: 2, h: 2, bits: vec![true; 4] };
+        let u = upsample_mask(&m, (4, 4), (8, 8));
+        assert_eq!((u.x, u.y, u.w, u.h, u.area()), (2, 2, 4, 4, 16));
+        // Factor 5/3: target columns 0..5 sample source columns 0, 0, 1, 2, 2 (centres 0.3, 0.9,
+        // 1.5, 2.1, 2.7), so source column 1 of a 3 x 1 frame is target column 2 alone, and an
+        // L of source pixels keeps its shape.
+        let m = LocalMask { x: 1, y: 0, w: 1, h: 1, bits: vec![true] };
+        let u = upsample_mask(&m, (3, 1), (5, 1));
+        assert_eq!((u.x, u.y, u.w, u.h, u.area()), (2, 0, 1, 1, 1));
+        let m = LocalMask { x: 0, y: 0, w: 2, h: 2, bits: vec![true, false, true, true] };
+        let u = upsample_mask(&m, (3, 3), (5, 5));
+        // Source (0, 0) -> target x, y in 0..2; (0, 1) -> x 0..2, y 2; (1, 1) -> x 2, y 2.
+        assert_eq!((u.x, u.y, u.w, u.h), (0, 0, 3, 3));
+        let set: Vec<bool> = u.bits.clone();
+        assert_eq!(set, vec![true, true, false, true, true, false, true, true, true]);
+        // An empty mask stays empty.
+        let e = LocalMask { x: 0, y: 0, w: 1, h: 1, bits: vec![false] };
+        assert_eq!(upsample_mask(&e, (3, 3), (5, 5)).area(), 0);
+    }
+
+    #[test]
+    fn logistic_score_hand_computed() {
+        let mut w = [0.0; REGION_FEATURES];
+        w[0] = 2.0;
+        w[4] = -1.0;
+        let mut x = [0.0; REGION_FEATURES];
+        x[0] = 0.5;
+        x[4] = 1.0;
+        // z = -0 + 2 * 0.5 - 1 = 0.
+        assert!((logistic_score(&x, &w, 0.0) - 0.5).abs() < 1e-7);
+        // z = ln 3: 3 / 4.
+        assert!((logistic_score(&x, &w, 3f32.ln()) - 0.75).abs() < 1e-6);
+        assert!(logistic_score(&x, &w, -40.0) < 1e-12);
+    }
+
+    #[test]
     fn config_ranges() {
         assert!(ClassicalConfig::default().validate().is_ok());
-        let c = ClassicalConfig { hue_min: 80.0, ..Default::default() };
+        let c = ClassicalConfig { hue_min: 90.0, ..Default::default() };
         assert!(c.validate().unwrap_err().contains("classical.hue_min"));
+        let mut w = ClassicalConfig::default().score_weights;
+        w[3] = f32::NAN;
+        let c = ClassicalConfig { score_weights: w, ..Default::default() };
+        assert!(c.validate().unwrap_err().contains("classical.score_weights[3]"));
     }
 }

@@ -4,6 +4,9 @@
 //! Files are read with `store::ply`; other files in the folder are ignored. Heads are measured
 //! in parallel with rayon, each with its own seed derived from the run seed and the head id, so
 //! the output (ordered by id) is the same whatever the thread count.
+//!
+//! [`measure_gaussian_heads`] measures the heads of a segmented model directly (what `process`
+//! does), with the cloud source of [`HeadCloud`].
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -11,8 +14,10 @@ use std::path::{Path, PathBuf};
 use rayon::prelude::*;
 
 use super::params::TraitParams;
+use super::splats::{self, HeadCloud};
 use super::traits::{measure_head, HeadMeasurement};
 use super::{PhenotypeError, Result};
+use crate::splat::Gaussians;
 use crate::store::heads::HeadRecord;
 use crate::store::plot::PlotInfo;
 use crate::store::ply::read_ply_points;
@@ -138,6 +143,67 @@ pub fn measure_folder(
         .collect()
 }
 
+/// Measures every labelled head of a segmented model: head `id` is the Gaussians whose label is
+/// `id` (labels as in `gaussians.ply`'s `instance`, 0 = none), its cloud chosen by `cloud`
+/// ([`HeadCloud`]: centres, or `params.subsample_max_points` samples drawn from the splats).
+/// Returns the measurements in id order, each with the cloud it was measured on, and `source`
+/// set to `model` for every head.
+pub fn measure_gaussian_heads(
+    g: &Gaussians,
+    labels: &[u32],
+    cloud: HeadCloud,
+    params: &TraitParams,
+    plot: Option<&PlotInfo>,
+    seed: u64,
+    model: &Path,
+) -> Result<Vec<(MeasuredHead, Vec<[f64; 3]>)>> {
+    params.check()?;
+    if labels.len() != g.len() {
+        return Err(PhenotypeError::File {
+            path: model.to_path_buf(),
+            message: format!(
+                "expected one instance label per Gaussian ({}), found {}",
+                g.len(),
+                labels.len()
+            ),
+        });
+    }
+    let mut members: BTreeMap<u32, Vec<usize>> = BTreeMap::new();
+    for (i, &l) in labels.iter().enumerate() {
+        if l != 0 {
+            members.entry(l).or_default().push(i);
+        }
+    }
+    let members: Vec<(u32, Vec<usize>)> = members.into_iter().collect();
+    members
+        .par_iter()
+        .map(|(id, idx)| {
+            let hs = head_seed(seed, *id);
+            let pts = if cloud.uses_splats(idx.len(), params.hdbscan_min_cluster_size) {
+                splats::sample_splats(
+                    g,
+                    idx,
+                    params.subsample_max_points,
+                    splats::TRUNCATE_SIGMA,
+                    hs ^ 0x5EED,
+                )
+            } else {
+                splats::centres(g, idx)
+            };
+            let m = measure_head(&pts, params, hs).map_err(|e| PhenotypeError::File {
+                path: model.to_path_buf(),
+                message: format!("head {id}: {e}"),
+            })?;
+            let head = MeasuredHead {
+                record: head_record(*id, &m, plot),
+                measurement: m,
+                source: model.to_path_buf(),
+            };
+            Ok((head, pts))
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -147,6 +213,88 @@ mod tests {
 
     fn to_f32(p: &[[f64; 3]]) -> Vec<[f32; 3]> {
         p.iter().map(|q| [q[0] as f32, q[1] as f32, q[2] as f32]).collect()
+    }
+
+    /// `k` flat Gaussians fitted to patches of `surface` (nearest of `k` seed points): mean,
+    /// covariance eigen-axes as rotation, standard deviations as scales — a coarse splat model
+    /// of the surface, as a briefly trained low-resolution 3DGS would have.
+    fn splat_model_of(surface: &[[f64; 3]], k: usize, g: &mut crate::splat::Gaussians) {
+        use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
+        let seeds: Vec<Vector3<f64>> =
+            (0..k).map(|i| Vector3::from(surface[i * surface.len() / k])).collect();
+        let mut groups = vec![Vec::new(); k];
+        for p in surface {
+            let v = Vector3::from(*p);
+            let best =
+                (0..k).min_by(|&a, &b| (seeds[a] - v).norm().total_cmp(&(seeds[b] - v).norm())).unwrap();
+            groups[best].push(v);
+        }
+        for pts in groups.iter().filter(|p| p.len() >= 4) {
+            let mean = pts.iter().sum::<Vector3<f64>>() / pts.len() as f64;
+            let cov = pts.iter().map(|p| (p - mean) * (p - mean).transpose()).sum::<Matrix3<f64>>()
+                / pts.len() as f64;
+            let eig = cov.symmetric_eigen();
+            let mut r = eig.eigenvectors;
+            if r.determinant() < 0.0 {
+                r.set_column(2, &(-r.column(2)));
+            }
+            let q = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
+            let scales = eig.eigenvalues.map(|e| e.max(1e-8).sqrt().max(2e-4));
+            g.push(&crate::splat::Gaussian {
+                position: [mean.x as f32, mean.y as f32, mean.z as f32],
+                log_scale: [scales.x.ln() as f32, scales.y.ln() as f32, scales.z.ln() as f32],
+                rotation: [q.w as f32, q.i as f32, q.j as f32, q.k as f32],
+                opacity_logit: 2.0,
+                ..crate::splat::Gaussian::default()
+            });
+        }
+    }
+
+    #[test]
+    fn a_coarse_splat_model_of_a_head_is_measured_on_splat_samples() {
+        // A 9 x 1.6 x 1.2 cm head as 40 splats: too few centres for HDBSCAN's 250, so `centres`
+        // leaves it degenerate while `auto` samples the splats and gets the dense surface's
+        // traits: length within 8 %, width within 15 %, volume within 25 % (measured: -2.4 %,
+        // +0.6 %, +11 %; the hull of splat samples is a little larger than the surface's).
+        let mut rng = shapes::rng(11);
+        let surface = shapes::ellipsoid_surface(&mut rng, 6000, [0.045, 0.008, 0.006], [0.3, 0.4, 0.8]);
+        let truth = measure_head(&surface, &TraitParams::default(), 1).unwrap().traits.unwrap();
+        let mut g = crate::splat::Gaussians::default();
+        splat_model_of(&surface, 40, &mut g);
+        let head_n = g.len();
+        // A second, unlabelled patch of ground that must not leak into the head.
+        let ground = shapes::ellipsoid_surface(&mut rng, 2000, [0.2, 0.2, 0.001], [0.3, 0.4, 0.0]);
+        splat_model_of(&ground, 30, &mut g);
+        let labels: Vec<u32> = (0..g.len()).map(|i| if i < head_n { 7 } else { 0 }).collect();
+        let params = TraitParams::default();
+        let model = Path::new("gaussians.ply");
+        let centres =
+            measure_gaussian_heads(&g, &labels, HeadCloud::Centres, &params, None, 5, model).unwrap();
+        assert_eq!(centres.len(), 1);
+        assert_eq!(centres[0].0.record.id, 7);
+        assert!(
+            centres[0].0.measurement.traits.is_none(),
+            "{head_n} centres cannot form a 250-point cluster"
+        );
+        let auto = measure_gaussian_heads(&g, &labels, HeadCloud::Auto, &params, None, 5, model).unwrap();
+        let (m, cloud) = &auto[0];
+        assert_eq!(cloud.len(), params.subsample_max_points);
+        assert!(cloud.iter().all(|p| p[2] > 0.7), "a sample left the head: ground leaked in");
+        let t = m.measurement.traits.as_ref().expect("splat samples give traits");
+        let rel = |a: f64, b: f64| (a - b).abs() / b;
+        assert!(rel(t.length_m, truth.length_m) < 0.08, "length {} vs {}", t.length_m, truth.length_m);
+        assert!(rel(t.width_m, truth.width_m) < 0.15, "width {} vs {}", t.width_m, truth.width_m);
+        assert!(rel(t.volume_m3, truth.volume_m3) < 0.25, "volume {} vs {}", t.volume_m3, truth.volume_m3);
+        // Deterministic: the same seed gives the same cloud and traits.
+        let again = measure_gaussian_heads(&g, &labels, HeadCloud::Auto, &params, None, 5, model).unwrap();
+        assert_eq!(again[0].1, *cloud);
+        // A label vector of the wrong length is an error naming the model.
+        let err =
+            measure_gaussian_heads(&g, &labels[1..], HeadCloud::Auto, &params, None, 5, model).unwrap_err();
+        assert!(
+            err.to_string().contains("gaussians.ply") && err.to_string().contains("one instance label"),
+            "{err}"
+        );
     }
 
     #[test]

@@ -9,6 +9,8 @@
 //! - [`traits`]: PCA, length (smoothing curve in the PC1-PC2 plane, [`spline`]), width, convex
 //!   hull volume ([`hull`]), curvature, inclination; [`measure_head`] runs the whole chain and
 //!   reports degenerate heads with a reason instead of failing;
+//! - [`splats`]: a head's cloud from its Gaussians — their centres, or points drawn from the
+//!   splats for coarse reconstructions ([`HeadCloud`]);
 //! - [`batch`]: measuring a folder of per-head clouds in parallel into [`HeadRecord`]s;
 //! - [`rows`]: row assignment from `plot.json`, per-row summaries, `rows.csv`, one-way ANOVA;
 //! - [`stats`]: descriptive statistics, ANOVA, Pearson correlation, MAE/MAPE;
@@ -28,6 +30,7 @@ pub mod hull;
 pub mod mcd;
 pub mod params;
 pub mod rows;
+pub mod splats;
 pub mod spline;
 pub mod stats;
 pub mod traits;
@@ -39,6 +42,7 @@ pub use agreement::{agreement, AgreementParams, AgreementReport};
 pub use batch::{measure_folder, MeasuredHead};
 pub use params::TraitParams;
 pub use rows::{anova_by_trait, row_summaries, write_rows_csv, RowSummary, Trait};
+pub use splats::HeadCloud;
 pub use traits::{measure_head, Degenerate, HeadMeasurement, HeadTraits};
 
 use std::path::PathBuf;

@@ -38,7 +38,7 @@ use time::OffsetDateTime;
 
 use crate::config::{Config, ConfigIssue, PipelineConfig, SplatBackend};
 use crate::perceive::{detect_dataset, PerceiveConfig, PerceiveError};
-use crate::phenotype::{batch, rows as prow, PhenotypeError, TraitParams};
+use crate::phenotype::{batch, rows as prow, HeadCloud, PhenotypeError, TraitParams};
 use crate::publish::{PlotSummary, PublishError, Quality, SummaryInput};
 use crate::segment3d::{self, SegmentError, SegmentParams, SegmentationReport};
 use crate::splat::ply::load_ply;
@@ -153,6 +153,8 @@ pub struct ProcessOptions {
     pub backend: BackendKind,
     pub segment: SegmentParams,
     pub traits: TraitParams,
+    /// Where each head's cloud comes from: its Gaussian centres or samples of its splats.
+    pub head_cloud: HeadCloud,
     /// Seed of the trait stage's subsampling (training and association have their own in
     /// `train` and `segment`, all set from `pipeline.seed` by [`ProcessOptions::from_config`]).
     pub seed: u64,
@@ -173,10 +175,16 @@ impl ProcessOptions {
             warnings: Vec::new(),
             perceive: PerceiveConfig::default(),
             reuse_masks: false,
-            train: TrainConfig { seed, ..TrainConfig::for_steps(steps) },
+            train: TrainConfig {
+                seed,
+                head_weight: crate::config::DEFAULT_HEAD_WEIGHT,
+                no_points_init: crate::splat::train::init::NoPointsInit::Stereo,
+                ..TrainConfig::for_steps(steps)
+            },
             backend: BackendKind::Cpu,
             segment,
             traits: TraitParams::default(),
+            head_cloud: HeadCloud::default(),
             seed,
             force: false,
         }
@@ -204,8 +212,12 @@ impl ProcessOptions {
         o.backend = backend_kind(p.splat_backend)
             .map_err(|e| PipelineError::Options(format!("pipeline.splat_backend: {e}")))?;
         o.train.max_gaussians = (p.max_gaussians > 0).then_some(p.max_gaussians as usize);
+        o.train.head_weight = p.head_weight;
+        o.train.no_points_init = p.init_without_points;
+        o.segment.backend = p.segment_backend;
         o.perceive = p.perceive.clone();
         o.traits = p.traits.clone();
+        o.head_cloud = p.head_cloud;
         o.reuse_masks = p.reuse_masks;
         if p.downscale != 1 {
             o.warnings.push(format!(
@@ -245,6 +257,12 @@ pub fn validate_pipeline_config(p: &PipelineConfig) -> Vec<ConfigIssue> {
     let mut v = Vec::new();
     if let Err(e) = backend_kind(p.splat_backend) {
         v.push(ConfigIssue { path: "pipeline.splat_backend".into(), message: e.to_string() });
+    }
+    if !(p.head_weight.is_finite() && p.head_weight > 0.0) {
+        v.push(ConfigIssue {
+            path: "pipeline.head_weight".into(),
+            message: format!("expected a finite factor > 0 (1 = unweighted), found {}", p.head_weight),
+        });
     }
     for (key, message) in p.traits.validate() {
         v.push(ConfigIssue { path: format!("pipeline.traits.{key}"), message });
@@ -288,13 +306,23 @@ pub fn process(dataset: &Path, out: &Path, opts: &ProcessOptions) -> Result<Proc
 
     let dataset_files = run.dataset_inputs()?;
     let detect = run.stage(Stage::Detect, run.detect_inputs(&dataset_files)?, |r| r.detect())?;
-    let train = run.stage(Stage::Train, run.train_inputs(&dataset_files), |r| r.train())?;
+    let mut train_inputs = run.train_inputs(&dataset_files);
+    if opts.train.head_weight != 1.0 {
+        // Head-weighted training reads the detected masks.
+        train_inputs.extend(lines(&detect));
+    }
+    let train = run.stage(Stage::Train, train_inputs, |r| r.train())?;
     let seg_inputs = [lines(&train), lines(&detect), vec![format!("segment {:?}", opts.segment)]].concat();
     let segment = run.stage(Stage::Segment, seg_inputs, |r| r.segment())?;
     let plot_line = run.plot_line()?;
     let trait_inputs = [
         lines(&segment),
-        vec![plot_line.clone(), format!("traits {:?}", opts.traits), format!("seed {}", opts.seed)],
+        vec![
+            plot_line.clone(),
+            format!("traits {:?}", opts.traits),
+            format!("head cloud {}", opts.head_cloud.name()),
+            format!("seed {}", opts.seed),
+        ],
     ]
     .concat();
     let traits = run.stage(Stage::Traits, trait_inputs, |r| r.traits())?;
@@ -531,8 +559,22 @@ impl Run<'_> {
 
     fn traits(&mut self) -> Result<Vec<(Root, String)>, PipelineError> {
         let plot = self.ds.plot.as_ref();
-        let measured =
-            batch::measure_folder(&self.out.join("heads"), &self.opts.traits, plot, self.opts.seed)?;
+        let model = self.out.join("gaussians.ply");
+        let ply = load_ply(&model)
+            .map_err(|e| PhenotypeError::File { path: model.clone(), message: e.to_string() })?;
+        let labels = ply.instances.map(|i| i.labels).unwrap_or_else(|| vec![0; ply.gaussians.len()]);
+        let measured: Vec<batch::MeasuredHead> = batch::measure_gaussian_heads(
+            &ply.gaussians,
+            &labels,
+            self.opts.head_cloud,
+            &self.opts.traits,
+            plot,
+            self.opts.seed,
+            &model,
+        )?
+        .into_iter()
+        .map(|(m, _)| m)
+        .collect();
         let seg: SegmentationReport = read_json(self.out.join("segmentation.json"))?;
         let mut records: Vec<HeadRecord> = measured.iter().map(|m| m.record.clone()).collect();
         for r in &mut records {

@@ -5,7 +5,8 @@
 //! Owns: the segmentation kernels of the CPU reference ([`kernels`]: per-view buffers, the
 //! FlashSplat contribution accumulation, selection and instance-label rendering — written as
 //! tile kernels on flat buffers that port 1:1 to the Vulkan backend), cropped binary masks and
-//! label layers ([`masks`]), the closed-form assignment ([`lift`]), the match-and-fine-tune loop
+//! label layers ([`masks`]), kernel S1 on Vulkan and the backend choice ([`vulkan`]), the
+//! closed-form assignment ([`lift`]), the match-and-fine-tune loop
 //! ([`associate`]), the result files ([`Segmentation::write_outputs`]) and the evaluation
 //! against ground truth ([`eval`]).
 //!
@@ -40,22 +41,26 @@
 //!
 //! # For the CLI
 //! `wheatd segment DATASET RESULT [--masks detected|gt] [--criterion iou|precision]
-//! [--threshold T] [--background-bias B] [--seed N] [--json]` = [`SegmentParams::from_cli`] +
-//! [`segment_result_dir`] (reads `RESULT/gaussians.ply`, masks from `DATASET/masks/` or, with
-//! `--masks gt` ([`MaskSource::GroundTruth`]), `DATASET/gt/masks/`; writes the files above into
-//! RESULT) + [`Segmentation::summary_lines`]. `wheatd eval masks DATASET RESULT [--iou T]
+//! [--threshold T] [--background-bias B] [--seed N] [--backend cpu|vulkan] [--device D] [--json]`
+//! = [`SegmentParams::from_cli`] (+ [`SegmentParams::backend`]) + [`segment_result_dir_on`]
+//! (reads `RESULT/gaussians.ply`, masks from `DATASET/masks/` or, with `--masks gt`
+//! ([`MaskSource::GroundTruth`]), `DATASET/gt/masks/`; writes the files above into RESULT) + [`Segmentation::summary_lines`]. `wheatd eval masks DATASET RESULT [--iou T]
 //! [--json]` = [`eval::evaluate_result_dir`], whose [`eval::EvalReport`] serialises to JSON and
 //! prints as [`eval::EvalReport::summary_lines`].
 //!
 //! # What is not here
-//! The accumulation runs on the CPU only; a Vulkan port of kernels S1–S3 (they are written to
-//! reuse the splat backend's stage 1–4 buffers) is not built.
+//! Kernel S1 also runs on Vulkan ([`vulkan`]: [`SegmentParams::backend`] =
+//! [`SegmentBackend::Vulkan`], `wheatd segment --backend vulkan [--device D]`,
+//! `pipeline.segment_backend`; it reads the same S0 buffers and gives the same sums up to float
+//! rounding); kernels S2 and S3 (association's selection renders, the held-out renders) run on
+//! the CPU only.
 
 pub mod associate;
 pub mod eval;
 pub mod kernels;
 pub mod lift;
 pub mod masks;
+pub mod vulkan;
 
 use std::path::Path;
 use std::time::Instant;
@@ -66,6 +71,7 @@ use crate::splat::camera::SplatCamera;
 use crate::splat::model::Gaussians;
 use crate::splat::ply::{load_ply, save_ply, InstanceType, Instances, PlyError};
 use crate::splat::render::{RenderError, RenderOptions};
+use crate::splat::vulkan::DeviceSelector;
 use crate::store::atomic::{write_atomic, write_json};
 use crate::store::dataset::Dataset;
 use crate::store::masks::ViewMasks;
@@ -81,6 +87,7 @@ pub use kernels::{
 };
 pub use lift::{is_foreground, lift_instances, lift_mask_set, ViewContribs};
 pub use masks::MaskBits;
+pub use vulkan::{open_accumulator, DeviceView, SegmentBackend, VulkanAccumulator};
 
 /// Error of segmentation and evaluation; every message is one line.
 #[derive(Debug, thiserror::Error)]
@@ -101,6 +108,8 @@ pub enum SegmentError {
     Params(String),
     #[error("{0}")]
     Input(String),
+    #[error("Vulkan accumulation: {0}")]
+    Vulkan(#[from] crate::splat::vulkan::VulkanError),
 }
 
 /// Which masks of a dataset association uses.
@@ -145,6 +154,8 @@ pub struct SegmentParams {
     pub render: RenderOptions,
     /// Masks with fewer pixels neither seed nor match (1: every non-empty mask, as the reference).
     pub min_mask_area: u64,
+    /// Where kernel S1 runs (the CPU reference by default).
+    pub backend: SegmentBackend,
 }
 
 impl Default for SegmentParams {
@@ -154,6 +165,7 @@ impl Default for SegmentParams {
             associate: AssociateParams::default(),
             render: RenderOptions { sh_degree: 0, ..Default::default() },
             min_mask_area: 1,
+            backend: SegmentBackend::Cpu,
         }
     }
 }
@@ -236,6 +248,9 @@ pub struct ParamsReport {
     pub alpha_min: f32,
     pub alpha_max: f32,
     pub t_min: f32,
+    /// The backend kernel S1 ran on (`cpu` after a fallback).
+    #[serde(default)]
+    pub backend: SegmentBackend,
 }
 
 /// Contents of `segmentation.json`.
@@ -272,6 +287,16 @@ pub struct Segmentation {
 /// Segments a dataset: training views' masks from `params.masks`, held-out views (cameras 11
 /// and 12) rendered. Fails when no training view has masks.
 pub fn segment(ds: &Dataset, g: &Gaussians, params: &SegmentParams) -> Result<Segmentation, SegmentError> {
+    segment_on(ds, g, params, &DeviceSelector::Auto)
+}
+
+/// [`segment`] with the Vulkan device (for [`SegmentBackend::Vulkan`]) chosen by `device`.
+pub fn segment_on(
+    ds: &Dataset,
+    g: &Gaussians,
+    params: &SegmentParams,
+    device: &DeviceSelector,
+) -> Result<Segmentation, SegmentError> {
     let mut views = Vec::with_capacity(ds.views.len());
     for v in &ds.views {
         let camera =
@@ -297,7 +322,7 @@ pub fn segment(ds: &Dataset, g: &Gaussians, params: &SegmentParams) -> Result<Se
             ds.root.display()
         )));
     }
-    segment_views(&views, g, params)
+    segment_views_on(&views, g, params, device)
 }
 
 /// [`segment`] on in-memory views (see [`InputView`]).
@@ -305,6 +330,18 @@ pub fn segment_views(
     views: &[InputView],
     g: &Gaussians,
     params: &SegmentParams,
+) -> Result<Segmentation, SegmentError> {
+    segment_views_on(views, g, params, &DeviceSelector::Auto)
+}
+
+/// [`segment_views`] with the Vulkan device chosen by `device`. With
+/// [`SegmentBackend::Vulkan`] and no usable device (`device` = `auto`), kernel S1 falls back
+/// to the CPU with a warning and the result's `params.backend` says `cpu`.
+pub fn segment_views_on(
+    views: &[InputView],
+    g: &Gaussians,
+    params: &SegmentParams,
+    device: &DeviceSelector,
 ) -> Result<Segmentation, SegmentError> {
     let start = Instant::now();
     params.associate.validate().map_err(SegmentError::Params)?;
@@ -321,6 +358,13 @@ pub fn segment_views(
                 .map_err(|err| SegmentError::Camera { view: v.name.clone(), err })?,
         );
     }
+    // The device and its two pipelines (counted in `prepare`).
+    let gpu = match params.backend {
+        SegmentBackend::Cpu => None,
+        SegmentBackend::Vulkan => open_accumulator(device)?,
+    };
+    let mut params = *params;
+    params.backend = if gpu.is_some() { SegmentBackend::Vulkan } else { SegmentBackend::Cpu };
     let prepare_s = t.elapsed().as_secs_f64();
     // 2. accumulate
     let t = Instant::now();
@@ -343,7 +387,13 @@ pub fn segment_views(
             mb.push(if b.area < params.min_mask_area { MaskBits::empty() } else { b });
         }
         let layers = masks::label_layers(&mb, m.width, m.height);
-        let sums: Vec<LabelContribs> = layers.iter().map(|l| accumulate_labels(vb, l, opts, None)).collect();
+        let sums: Vec<LabelContribs> = match &gpu {
+            None => layers.iter().map(|l| accumulate_labels(vb, l, opts, None)).collect(),
+            Some(acc) => {
+                let dv = acc.upload_view(vb)?;
+                layers.iter().map(|l| acc.accumulate(&dv, l, opts)).collect::<Result<_, _>>()?
+            }
+        };
         contribs.push(ViewContribs::from_layers(&sums, mb.len()));
         bits.push(mb);
     }
@@ -387,7 +437,7 @@ pub fn segment_views(
             view_buffer_bytes,
             contrib_bytes,
         },
-        params: *params,
+        params,
         n_train_views: train.len(),
     })
 }
@@ -489,6 +539,7 @@ impl Segmentation {
                 alpha_min: r.alpha_min,
                 alpha_max: r.alpha_max,
                 t_min: r.t_min,
+                backend: self.params.backend,
             },
             held_out_views: self.held_out.iter().map(|m| m.view.clone()).collect(),
         }
@@ -570,10 +621,20 @@ pub fn segment_result_dir(
     result: &Path,
     params: &SegmentParams,
 ) -> Result<Segmentation, SegmentError> {
+    segment_result_dir_on(dataset, result, params, &DeviceSelector::Auto)
+}
+
+/// [`segment_result_dir`] with the Vulkan device chosen by `device` (`wheatd segment --device`).
+pub fn segment_result_dir_on(
+    dataset: &Path,
+    result: &Path,
+    params: &SegmentParams,
+    device: &DeviceSelector,
+) -> Result<Segmentation, SegmentError> {
     let ds = Dataset::open(dataset)?;
     let path = result.join("gaussians.ply");
     let ply = load_ply(&path).map_err(|err| SegmentError::PlyFile { path, err })?;
-    let seg = segment(&ds, &ply.gaussians, params)?;
+    let seg = segment_on(&ds, &ply.gaussians, params, device)?;
     seg.write_outputs(result, &ply.gaussians)?;
     Ok(seg)
 }

@@ -135,7 +135,8 @@ pub fn bench_scene(
         let reps = steps.clamp(1, 5);
         let mut stages: Vec<(String, f64)> = Vec::new();
         for _ in 0..reps {
-            let s = vk.renderer_mut().fused_step(&cam, &opts, &target, LAMBDA_DSSIM, Some((&adam, &lr)))?;
+            let s =
+                vk.renderer_mut().fused_step(&cam, &opts, &target, LAMBDA_DSSIM, Some((&adam, &lr)), None)?;
             for (label, t) in s.timings.marks {
                 match stages.iter_mut().find(|(l, _)| l == label) {
                     Some((_, acc)) => *acc += t / reps as f64,

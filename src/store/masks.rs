@@ -146,7 +146,7 @@ impl Rle {
     }
 
     /// Runs of ones as column-major `[start, end)` intervals.
-    fn one_runs(&self) -> impl Iterator<Item = (u64, u64)> + '_ {
+    pub(crate) fn one_runs(&self) -> impl Iterator<Item = (u64, u64)> + '_ {
         let mut pos = 0u64;
         self.counts.iter().enumerate().filter_map(move |(i, &c)| {
             let start = pos;

@@ -114,12 +114,18 @@ pub fn wheatd() -> Command {
 
 /// A `tiny` simulated rig config under `root` for broker `url`, `capture` appended.
 pub fn write_config(root: &Path, url: &str, extra: &str) -> PathBuf {
-    let mut text = wheat3dgs::daemon::demo::simulated_config_toml(
-        wheat3dgs::sim::Preset::Tiny,
-        5,
-        &root.join("store"),
-        url,
-    );
+    write_preset_config(wheat3dgs::sim::Preset::Tiny, 5, root, url, extra)
+}
+
+/// [`write_config`] for the simulated rig of any preset and seed.
+pub fn write_preset_config(
+    preset: wheat3dgs::sim::Preset,
+    seed: u64,
+    root: &Path,
+    url: &str,
+    extra: &str,
+) -> PathBuf {
+    let mut text = wheat3dgs::daemon::demo::simulated_config_toml(preset, seed, &root.join("store"), url);
     text.push('\n');
     text.push_str(extra);
     let path = root.join("wheatd.toml");

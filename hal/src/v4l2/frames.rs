@@ -6,12 +6,16 @@
 //! [`SequenceTracker::v4l2`](crate::aravis::SequenceTracker::v4l2).
 
 use std::borrow::Cow;
+use std::fmt;
+
+use serde::{Deserialize, Serialize};
 
 use crate::camera::{FrameData, PixelFormat};
 use crate::error::HalError;
 
-/// Payload formats the backend decodes, by V4L2 FourCC.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+/// Payload formats the backend decodes, by V4L2 FourCC; in configs `yuyv`, `mjpeg`, `grey`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum V4l2Format {
     /// `YUYV`: packed Y0 U Y1 V, 2 bytes per pixel, BT.601 limited range.
     Yuyv,
@@ -35,6 +39,31 @@ impl V4l2Format {
     pub fn from_fourcc(code: [u8; 4]) -> Option<V4l2Format> {
         [V4l2Format::Yuyv, V4l2Format::Mjpeg, V4l2Format::Grey].into_iter().find(|f| f.fourcc() == code)
     }
+
+    /// The config spelling (`yuyv`, `mjpeg`, `grey`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            V4l2Format::Yuyv => "yuyv",
+            V4l2Format::Mjpeg => "mjpeg",
+            V4l2Format::Grey => "grey",
+        }
+    }
+
+    /// Whether frames of this format carry colour.
+    pub fn is_colour(self) -> bool {
+        self != V4l2Format::Grey
+    }
+}
+
+impl fmt::Display for V4l2Format {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// A FourCC code as text (`MJPG`); non-printable bytes as `?`.
+pub fn fourcc_str(code: [u8; 4]) -> String {
+    code.iter().map(|&b| if b.is_ascii_graphic() || b == b' ' { char::from(b) } else { '?' }).collect()
 }
 
 /// BT.601 limited-range YCbCr to RGB, rounded and clamped (integer arithmetic, 16.16 fixed).
@@ -208,6 +237,8 @@ mod tests {
             assert_eq!(V4l2Format::from_fourcc(f.fourcc()), Some(f));
         }
         assert_eq!(V4l2Format::from_fourcc(*b"NV12"), None);
+        assert_eq!(fourcc_str(*b"MJPG"), "MJPG");
+        assert_eq!(fourcc_str([b'Y', 0, 0xff, b'V']), "Y??V");
     }
 
     #[test]

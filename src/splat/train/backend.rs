@@ -7,6 +7,7 @@
 //! [`CpuBackend`] is the reference, running [`crate::splat::render`] and
 //! [`crate::splat::adam`] on the host.
 
+use super::weights::PixelWeights;
 use std::borrow::Cow;
 
 use crate::splat::adam::{AdamConfig, GaussianAdam, LearningRates, ParamGroup};
@@ -125,9 +126,13 @@ pub trait Backend {
         lr: Option<&LearningRates>,
     ) -> Result<f32, BackendError> {
         let image = self.render(cam, opts)?;
-        let out = crate::splat::loss::loss_and_grad(image, target, cam.width, cam.height, lambda_dssim)?;
+        let mut out = crate::splat::loss::loss_and_grad(image, target, cam.width, cam.height, lambda_dssim)?;
         if !out.loss.is_finite() {
             return Ok(out.loss);
+        }
+        if let Some(w) = self.pixel_weights() {
+            check_weights(w, cam)?;
+            super::weights::apply(&mut out.grad, w);
         }
         self.backward(&out.grad)?;
         if let Some(lr) = lr {
@@ -135,6 +140,13 @@ pub trait Backend {
         }
         Ok(out.loss)
     }
+
+    /// Head weighting of the following [`train_step`](Backend::train_step)s (`None`: off): the
+    /// loss gradient of masked pixels is multiplied by the weight ([`super::weights`]).
+    fn set_pixel_weights(&mut self, weights: Option<PixelWeights>);
+
+    /// The weighting set by [`set_pixel_weights`](Backend::set_pixel_weights).
+    fn pixel_weights(&self) -> Option<&PixelWeights>;
 
     /// The current model (a download on a device backend).
     fn gaussians(&self) -> Result<Cow<'_, Gaussians>, BackendError>;
@@ -162,6 +174,17 @@ pub struct CpuBackend {
     stats: DensifyStats,
     last: Option<(SplatCamera, RenderOptions, Render)>,
     grads: Option<GaussianGrads>,
+    weights: Option<PixelWeights>,
+}
+
+/// A weighting whose mask is not of the camera's size is a programming error of the caller,
+/// reported instead of indexing out of bounds.
+pub(crate) fn check_weights(w: &PixelWeights, cam: &SplatCamera) -> Result<(), BackendError> {
+    if (w.mask.width, w.mask.height) == (cam.width, cam.height) {
+        Ok(())
+    } else {
+        Err(BackendError::Order("head mask size differs from the camera's"))
+    }
 }
 
 impl CpuBackend {
@@ -175,6 +198,7 @@ impl CpuBackend {
             model,
             last: None,
             grads: None,
+            weights: None,
         })
     }
 
@@ -223,6 +247,14 @@ impl Backend for CpuBackend {
         self.adam.lr = *lr;
         self.adam.step(&mut self.model, &g)?;
         Ok(())
+    }
+
+    fn set_pixel_weights(&mut self, weights: Option<PixelWeights>) {
+        self.weights = weights;
+    }
+
+    fn pixel_weights(&self) -> Option<&PixelWeights> {
+        self.weights.as_ref()
     }
 
     fn gaussians(&self) -> Result<Cow<'_, Gaussians>, BackendError> {

@@ -121,6 +121,12 @@ pub struct TrainConfig {
     /// a training camera from their mean), falling back to the half-diagonal of the initial
     /// points' bounding box when that is zero.
     pub scene_extent: Option<f64>,
+    /// Factor of the loss gradient inside the views' head masks (`masks/<view>.json`, see
+    /// [`super::weights`]); 1 = the reference's unweighted loss.
+    pub head_weight: f32,
+    /// Initial points of a dataset without sparse points: seeded random in the plot bounds
+    /// (the reference) or plane-sweep stereo on the calibrated views.
+    pub no_points_init: super::init::NoPointsInit,
 }
 
 impl Default for TrainConfig {
@@ -149,6 +155,8 @@ impl TrainConfig {
             image_cache_bytes: 1 << 30,
             render: RenderOptions::default(),
             scene_extent: None,
+            head_weight: 1.0,
+            no_points_init: super::init::NoPointsInit::Random,
         }
     }
 
@@ -203,6 +211,9 @@ impl TrainConfig {
             if !(v >= 0.0 && v.is_finite()) {
                 return bad(name, "a finite learning rate >= 0", v.to_string());
             }
+        }
+        if !pos(self.head_weight) {
+            return bad("head_weight", "a finite factor > 0 (1 = unweighted)", self.head_weight.to_string());
         }
         if !(0.0..=1.0).contains(&self.lambda_dssim) {
             return bad("lambda_dssim", "0..=1", self.lambda_dssim.to_string());
@@ -320,6 +331,10 @@ mod tests {
     fn validate_names_the_field() {
         let cases: Vec<(TrainConfig, &str)> = vec![
             (TrainConfig { steps: 0, ..Default::default() }, "steps: expected at least 1, found 0"),
+            (
+                TrainConfig { head_weight: 0.0, ..Default::default() },
+                "head_weight: expected a finite factor > 0",
+            ),
             (
                 TrainConfig { max_gaussians: Some(0), ..Default::default() },
                 "max_gaussians: expected at least 1",

@@ -1,5 +1,7 @@
 //! The initial model (the reference's `create_from_pcd`): one Gaussian per sparse COLMAP point,
-//! or seeded random points inside the plot bounds when the dataset has none.
+//! or, when the dataset has none, seeded random points inside the plot bounds (the reference)
+//! or plane-sweep stereo points on the visible surfaces ([`super::stereo`],
+//! [`NoPointsInit::Stereo`]; rig scans have calibrated poses but no SfM points).
 //!
 //! Each Gaussian: isotropic scale `sqrt(mean squared distance to its 3 nearest neighbours)`
 //! (squared distance clamped at 1e-7, as `distCUDA2`; k-NN by `kiddo`), identity rotation,
@@ -29,6 +31,20 @@ pub enum InitSource {
     Points3d,
     /// Uniform random points inside `plot.json`'s bounds.
     Random,
+    /// Plane-sweep stereo points from the calibrated training views.
+    Stereo,
+}
+
+/// The initialisation of a dataset without sparse points.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum NoPointsInit {
+    /// Seeded uniform random points in the plot bounds (the reference).
+    #[default]
+    Random,
+    /// Plane-sweep stereo on the training views ([`super::stereo`]); random when it finds
+    /// fewer than 100 points.
+    Stereo,
 }
 
 impl InitSource {
@@ -36,6 +52,7 @@ impl InitSource {
         match self {
             InitSource::Points3d => "points3d",
             InitSource::Random => "random",
+            InitSource::Stereo => "stereo",
         }
     }
 }
@@ -70,6 +87,20 @@ pub fn initial_gaussians(ds: &Dataset, cfg: &TrainConfig) -> Result<InitialModel
         let xyz = pts.clone().map(|p| [p.xyz[0] as f32, p.xyz[1] as f32, p.xyz[2] as f32]).collect();
         let rgb = pts.map(|p| p.rgb.map(|c| c as f32 / 255.0)).collect();
         (xyz, rgb, InitSource::Points3d, n)
+    } else if let Some((xyz, rgb)) = stereo_points(ds, cfg)? {
+        let n = xyz.len();
+        if n > cap {
+            let mut keep = index::sample(&mut rng, n, cap).into_vec();
+            keep.sort_unstable();
+            (
+                keep.iter().map(|&i| xyz[i]).collect(),
+                keep.iter().map(|&i| rgb[i]).collect(),
+                InitSource::Stereo,
+                n,
+            )
+        } else {
+            (xyz, rgb, InitSource::Stereo, n)
+        }
     } else {
         let plot = ds.plot.as_ref().ok_or_else(|| TrainError::NoInitialPoints { root: ds.root.clone() })?;
         let n = cfg.random_init_points.min(cap);
@@ -86,6 +117,31 @@ pub fn initial_gaussians(ds: &Dataset, cfg: &TrainConfig) -> Result<InitialModel
     };
     let gaussians = from_points(&xyz, &rgb, cfg.init_opacity);
     Ok(InitialModel { gaussians, source, points_available: available })
+}
+
+/// The stereo points of `ds` when `cfg` asks for them and the sweep finds at least 100.
+#[allow(clippy::type_complexity)]
+fn stereo_points(
+    ds: &Dataset,
+    cfg: &TrainConfig,
+) -> Result<Option<(Vec<[f32; 3]>, Vec<[f32; 3]>)>, TrainError> {
+    let (NoPointsInit::Stereo, Some(plot)) = (cfg.no_points_init, ds.plot.as_ref()) else {
+        return Ok(None);
+    };
+    let train: Vec<usize> = (0..ds.views.len()).filter(|&i| !ds.views[i].is_held_out()).collect();
+    if train.len() < 2 {
+        return Ok(None);
+    }
+    let params = super::stereo::SweepParams::default();
+    let (xyz, rgb) = super::stereo::sweep_points(ds, &train, &plot.bounds, &params, cfg.seed)?;
+    if xyz.len() < 100 {
+        tracing::warn!(
+            points = xyz.len(),
+            "stereo initialisation found too few points; random points instead"
+        );
+        return Ok(None);
+    }
+    Ok(Some((xyz, rgb)))
 }
 
 /// Gaussians at `xyz` with colours `rgb` (0..1) and opacity `opacity` (module docs).

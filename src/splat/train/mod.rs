@@ -30,7 +30,9 @@ pub mod images;
 pub mod init;
 pub mod memory;
 pub mod progress;
+pub mod stereo;
 pub mod vulkan;
+pub mod weights;
 
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
@@ -85,6 +87,8 @@ pub enum TrainError {
     #[error("loss at step {step}: {err}")]
     Loss { step: u64, err: LossError },
     /// A non-finite loss or parameter.
+    #[error("head masks of view {view}: {message}")]
+    HeadMasks { view: String, message: String },
     #[error("training diverged at step {step}: {what}")]
     Diverged { step: u64, what: String },
     #[error("{0}")]
@@ -196,6 +200,8 @@ pub struct Trainer<B: Backend> {
     /// Losses of the last epoch (one per training view).
     recent: VecDeque<f32>,
     peak_backend_bytes: u64,
+    /// Per view: the union of its head masks when `head_weight != 1` and it has masks.
+    head_masks: Vec<Option<std::sync::Arc<weights::HeadMask>>>,
 }
 
 impl<B: Backend> Trainer<B> {
@@ -250,6 +256,7 @@ impl<B: Backend> Trainer<B> {
         split_rng.set_stream(SPLIT_STREAM);
         let cache = ImageCache::new(dataset.views.len(), config.image_cache_bytes);
         let peak_backend_bytes = backend.memory_bytes();
+        let head_masks = head_masks(&dataset, &cameras, &train_views, config.head_weight)?;
         Ok(Self {
             dataset,
             config,
@@ -267,6 +274,7 @@ impl<B: Backend> Trainer<B> {
             totals: DensifyCounts::default(),
             recent: VecDeque::new(),
             peak_backend_bytes,
+            head_masks,
         })
     }
 
@@ -285,6 +293,11 @@ impl<B: Backend> Trainer<B> {
     /// Mutable access to the backend (e.g. to edit the model between steps).
     pub fn backend_mut(&mut self) -> &mut B {
         &mut self.backend
+    }
+
+    /// Training views whose loss is head-weighted (they have masks and `head_weight != 1`).
+    pub fn head_weighted_views(&self) -> usize {
+        self.head_masks.iter().flatten().count()
     }
 
     /// Steps done so far.
@@ -355,6 +368,10 @@ impl<B: Backend> Trainer<B> {
         let target = self.target(view)?;
         let cam = self.cameras[view];
         let opts = RenderOptions { sh_degree, ..self.config.render };
+        let weights = self.head_masks[view]
+            .as_ref()
+            .map(|m| weights::PixelWeights { mask: m.clone(), weight: self.config.head_weight });
+        self.backend.set_pixel_weights(weights);
         let d = self.config.densify;
         let densifying = step < d.until_step;
         let densify_now = densifying && step > d.from_step && step.is_multiple_of(d.interval);
@@ -625,6 +642,31 @@ pub fn train_on(
             Err(e) => Err(e.into()),
         },
     }
+}
+
+/// The head masks of the training views (`masks/<view>.json`) when `head_weight != 1`; views
+/// without masks train unweighted. A mask file of another size than its view is an error.
+fn head_masks(
+    ds: &Dataset,
+    cameras: &[SplatCamera],
+    train_views: &[usize],
+    head_weight: f32,
+) -> Result<Vec<Option<std::sync::Arc<weights::HeadMask>>>, TrainError> {
+    let mut out = vec![None; ds.views.len()];
+    if head_weight == 1.0 {
+        return Ok(out);
+    }
+    for &i in train_views {
+        let view = &ds.views[i].name;
+        let Some(vm) = ds.masks(view)? else { continue };
+        let (w, h) = (cameras[i].width, cameras[i].height);
+        let m = weights::HeadMask::from_view_masks(&vm, w, h).ok_or_else(|| TrainError::HeadMasks {
+            view: view.clone(),
+            message: format!("masks are {}x{}, the image is {w}x{h}", vm.width, vm.height),
+        })?;
+        out[i] = Some(std::sync::Arc::new(m));
+    }
+    Ok(out)
 }
 
 /// Runs `trainer` to the end and writes the result folder (see [`train`]); `device` names

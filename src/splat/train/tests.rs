@@ -276,6 +276,12 @@ impl<B: Backend> Backend for NanImage<B> {
     fn step(&mut self, lr: &LearningRates) -> Result<(), BackendError> {
         self.inner.step(lr)
     }
+    fn set_pixel_weights(&mut self, w: Option<super::weights::PixelWeights>) {
+        self.inner.set_pixel_weights(w)
+    }
+    fn pixel_weights(&self) -> Option<&super::weights::PixelWeights> {
+        self.inner.pixel_weights()
+    }
     fn gaussians(&self) -> Result<Cow<'_, Gaussians>, BackendError> {
         self.inner.gaussians()
     }

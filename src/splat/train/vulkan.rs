@@ -13,7 +13,8 @@ use crate::splat::model::{Gaussians, ModelError};
 use crate::splat::render::RenderOptions;
 use crate::splat::vulkan::{DeviceInfo, DeviceSelector, VulkanContext, VulkanError, VulkanRenderer};
 
-use super::backend::{Backend, BackendError, DensifyStats};
+use super::backend::{check_weights, Backend, BackendError, DensifyStats};
+use super::weights::PixelWeights;
 
 impl From<VulkanError> for BackendError {
     fn from(e: VulkanError) -> Self {
@@ -36,20 +37,34 @@ pub struct VulkanBackend {
     image: Vec<f32>,
     /// Gradients of a backward pass are on the device and not yet used by a step.
     has_grads: bool,
+    /// Head weighting of the next steps.
+    weights: Option<PixelWeights>,
 }
 
 impl VulkanBackend {
     /// Uploads `model` to the device of `ctx` (pipelines are created once per backend).
     pub fn new(ctx: &VulkanContext, model: Gaussians, adam: AdamConfig) -> Result<Self, BackendError> {
         model.validate()?;
-        Ok(Self { r: VulkanRenderer::new(ctx, &model)?, adam, image: Vec::new(), has_grads: false })
+        Ok(Self {
+            r: VulkanRenderer::new(ctx, &model)?,
+            adam,
+            image: Vec::new(),
+            has_grads: false,
+            weights: None,
+        })
     }
 
     /// Opens the device `sel` chooses and uploads `model`.
     pub fn open(sel: &DeviceSelector, model: Gaussians, adam: AdamConfig) -> Result<Self, VulkanError> {
         let ctx = VulkanContext::new(sel)?;
         model.validate()?;
-        Ok(Self { r: VulkanRenderer::new(&ctx, &model)?, adam, image: Vec::new(), has_grads: false })
+        Ok(Self {
+            r: VulkanRenderer::new(&ctx, &model)?,
+            adam,
+            image: Vec::new(),
+            has_grads: false,
+            weights: None,
+        })
     }
 
     /// The device trained on.
@@ -112,9 +127,21 @@ impl Backend for VulkanBackend {
         lr: Option<&LearningRates>,
     ) -> Result<f32, BackendError> {
         let adam = self.adam;
-        let s = self.r.fused_step(cam, opts, target, lambda_dssim, lr.map(|lr| (&adam, lr)))?;
+        if let Some(w) = &self.weights {
+            check_weights(w, cam)?;
+        }
+        let head = self.weights.as_ref().map(|w| (w.mask.bits.as_slice(), w.weight));
+        let s = self.r.fused_step(cam, opts, target, lambda_dssim, lr.map(|lr| (&adam, lr)), head)?;
         self.has_grads = lr.is_none();
         Ok(s.loss)
+    }
+
+    fn set_pixel_weights(&mut self, weights: Option<PixelWeights>) {
+        self.weights = weights;
+    }
+
+    fn pixel_weights(&self) -> Option<&PixelWeights> {
+        self.weights.as_ref()
     }
 
     fn gaussians(&self) -> Result<Cow<'_, Gaussians>, BackendError> {

@@ -177,7 +177,7 @@ impl Kernels {
             isect_reduce: ctx.kernel("isect_reduce", shaders::ISECT_REDUCE, 6, 16)?,
             project_backward: ctx.kernel("project_backward", shaders::PROJECT_BACKWARD, 15, 96)?,
             ssim_forward: ctx.kernel("ssim_forward", shaders::SSIM_FORWARD, 6, 80)?,
-            ssim_backward: ctx.kernel("ssim_backward", shaders::SSIM_BACKWARD, 6, 80)?,
+            ssim_backward: ctx.kernel("ssim_backward", shaders::SSIM_BACKWARD, 7, 80)?,
             loss_finalize: ctx.kernel("loss_finalize", shaders::LOSS_FINALIZE, 2, 80)?,
             adam: ctx.kernel("adam", shaders::ADAM, 4, 48)?,
             densify_stats: ctx.kernel("densify_stats", shaders::DENSIFY_STATS, 5, 16)?,
@@ -443,6 +443,25 @@ impl Kernels {
         scratch: &LossScratch,
         grad: &GpuBuffer,
     ) {
+        self.loss_weighted(r, img, target, grid, lambda_dssim, scratch, grad, None);
+    }
+
+    /// [`Self::loss`] with the gradient of the pixels in `head.0` (a row-major bitset of
+    /// `ceil(W H / 32)` words) multiplied by `head.1` ([`crate::splat::train::weights`]).
+    #[allow(clippy::too_many_arguments)]
+    pub fn loss_weighted(
+        &self,
+        r: &mut Recorder<'_>,
+        img: &GpuBuffer,
+        target: &GpuBuffer,
+        grid: &TileGrid,
+        lambda_dssim: f32,
+        scratch: &LossScratch,
+        grad: &GpuBuffer,
+        head: Option<(&GpuBuffer, f32)>,
+    ) {
+        // Unweighted: the target (read-only here, larger than any mask) stands in for the mask.
+        let (mask, head_weight) = head.unwrap_or((target, 1.0));
         let total = 3 * grid.width as usize * grid.height as usize;
         let w = crate::splat::loss::gaussian_window();
         let mut push = Push::default()
@@ -453,7 +472,7 @@ impl Kernels {
             .f((1.0 - lambda_dssim) / total as f32)
             .f(-lambda_dssim / total as f32)
             .f(lambda_dssim)
-            .f(0.0);
+            .f(head_weight);
         for v in w {
             push = push.f(v);
         }
@@ -463,7 +482,7 @@ impl Kernels {
         let b = [img, target, &scratch.g_m, &scratch.g_xx, &scratch.g_xy, &scratch.partials];
         r.dispatch(&self.ssim_forward, &b, &push, g3);
         r.mark("ssim_forward");
-        let b = [img, target, &scratch.g_m, &scratch.g_xx, &scratch.g_xy, grad];
+        let b = [img, target, &scratch.g_m, &scratch.g_xx, &scratch.g_xy, grad, mask];
         r.dispatch(&self.ssim_backward, &b, &push, g3);
         r.mark("ssim_backward");
         r.dispatch(&self.loss_finalize, &[&scratch.partials, &scratch.result], &push, [1, 1, 1]);

@@ -27,6 +27,8 @@ struct ImageBuffers {
     raster: DeviceRaster,
     v_image: GpuBuffer,
     target: GpuBuffer,
+    /// Head-mask bitset of the current step (`ceil(W H / 32)` words).
+    head_mask: GpuBuffer,
     loss: LossScratch,
 }
 
@@ -292,6 +294,7 @@ impl VulkanRenderer {
             raster: DeviceRaster::new(&ctx, &grid)?,
             v_image: ctx.buffer("v_image", 4 * px)?,
             target: ctx.buffer("target image", 4 * px)?,
+            head_mask: ctx.buffer("head mask", 4 * (px / 3).div_ceil(32).max(1))?,
             loss: LossScratch::new(&ctx, &grid)?,
         });
         Ok(())
@@ -490,12 +493,14 @@ impl VulkanRenderer {
         cfg: &AdamConfig,
         lr: &LearningRates,
     ) -> Result<StepStats, VulkanError> {
-        self.fused_step(cam, opts, target, lambda_dssim, Some((cfg, lr)))
+        self.fused_step(cam, opts, target, lambda_dssim, Some((cfg, lr)), None)
     }
 
     /// [`Self::train_step`] with the Adam update optional: with `adam = None` (a densification
     /// step, where the reference edits the model instead) the gradients and statistics are
-    /// left on the device and the forward state stays valid.
+    /// left on the device and the forward state stays valid. With `head = Some((bits, w))` the
+    /// loss gradient of the pixels in the row-major bitset `bits` is multiplied by `w`
+    /// ([`crate::splat::train::weights`]).
     pub fn fused_step(
         &mut self,
         cam: &SplatCamera,
@@ -503,12 +508,26 @@ impl VulkanRenderer {
         target: &[f32],
         lambda_dssim: f32,
         adam: Option<(&AdamConfig, &LearningRates)>,
+        head: Option<(&[u32], f32)>,
     ) -> Result<StepStats, VulkanError> {
         let (grid, m) = self.forward_prepare(cam, opts)?;
         let img = self.image.as_ref().ok_or_else(|| VulkanError::Memory("image buffers missing".into()))?;
         check_target(target, img)?;
         let ctx = self.k.context().clone();
         ctx.upload(&img.target, target)?;
+        if let Some((bits, _)) = head {
+            let words = img.raster.pixels.div_ceil(32);
+            if bits.len() != words {
+                return Err(RenderError::Length {
+                    what: "head mask words",
+                    expected: words,
+                    found: bits.len(),
+                }
+                .into());
+            }
+            ctx.upload(&img.head_mask, bits)?;
+        }
+        let head_buf = head.map(|(_, w)| (&img.head_mask, w));
         if adam.is_some() {
             self.adam.step += 1;
         }
@@ -516,7 +535,16 @@ impl VulkanRenderer {
         let timings = ctx.run(|r| {
             r.mark("start");
             in_b = forward_rest(&self.k, r, &self.proj, &self.isect, &grid, opts, m, &img.raster);
-            self.k.loss(r, &img.raster.image, &img.target, &grid, lambda_dssim, &img.loss, &img.v_image);
+            self.k.loss_weighted(
+                r,
+                &img.raster.image,
+                &img.target,
+                &grid,
+                lambda_dssim,
+                &img.loss,
+                &img.v_image,
+                head_buf,
+            );
             let f = ForwardState { cam: *cam, opts: *opts, intersections: m, sorted_in_b: in_b };
             self.record_backward(r, &f, img);
             if let Some((cfg, lr)) = adam {

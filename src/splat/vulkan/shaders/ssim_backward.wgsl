@@ -9,6 +9,8 @@
 @group(0) @binding(3) var<storage, read> g_xx: array<f32>;
 @group(0) @binding(4) var<storage, read> g_xy: array<f32>;
 @group(0) @binding(5) var<storage, read_write> grad: array<f32>;
+// Row-major bitset of head pixels (bit p of word p / 32); read only when head_weight != 1.
+@group(0) @binding(6) var<storage, read> head_mask: array<u32>;
 
 var<workgroup> s_m: array<f32, 676>;
 var<workgroup> s_xx: array<f32, 676>;
@@ -211,7 +213,11 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3
         } else if diff < 0.0 {
             sign = -1.0;
         }
-        grad[3u * p + c] = pc.k_l1 * sign + pc.k_ssim * (bm + 2.0 * x * bxx + y * bxy);
+        var wgt = 1.0;
+        if pc.head_weight != 1.0 && ((head_mask[p >> 5u] >> (p & 31u)) & 1u) == 1u {
+            wgt = pc.head_weight;
+        }
+        grad[3u * p + c] = wgt * (pc.k_l1 * sign + pc.k_ssim * (bm + 2.0 * x * bxx + y * bxy));
     }
     }
 }

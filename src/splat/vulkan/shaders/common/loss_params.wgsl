@@ -7,7 +7,8 @@ struct LossParams {
     k_l1: f32,
     k_ssim: f32,
     lambda: f32,
-    _p0: f32,
+    // Gradient factor of pixels in the head mask (ssim_backward; 1 = unweighted).
+    head_weight: f32,
     w0: vec4<f32>,
     w1: vec4<f32>,
     w2: vec4<f32>,
