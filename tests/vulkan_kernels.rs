@@ -389,6 +389,14 @@ fn max_abs(v: &[f32]) -> f32 {
     v.iter().fold(0.0f32, |m, x| m.max(x.abs()))
 }
 
+/// Gradient buffer `a` (device) against `b` (CPU reference): 1e-3 relative + 1e-3 of `b`'s
+/// largest magnitude, on all but 0.5 % of the values.
+fn assert_grads_close(name: &str, a: &[f32], b: &[f32]) {
+    let scale = max_abs(b);
+    let bad = a.iter().zip(b).filter(|(x, y)| (*x - *y).abs() > 1e-3 * y.abs() + 1e-3 * scale).count();
+    assert!(bad as f64 <= 5e-3 * b.len() as f64, "{name}: {bad} of {} outside tolerance", b.len());
+}
+
 struct RasterCase {
     seed: u64,
     n: usize,
@@ -679,10 +687,7 @@ fn renderer_forward_and_backward_match_the_cpu_renderer() {
         ("sh", &gg.sh, &gw.sh),
         ("means2d", &gg.means2d, &gw.means2d),
     ] {
-        let scale = max_abs(b);
-        let bad =
-            a.iter().zip(b.iter()).filter(|(x, y)| (*x - *y).abs() > 1e-3 * y.abs() + 1e-3 * scale).count();
-        assert!(bad as f64 <= 5e-3 * b.len() as f64, "{name}: {bad} of {} outside tolerance", b.len());
+        assert_grads_close(name, a, b);
     }
 }
 
@@ -900,10 +905,7 @@ fn vulkan_backend_step_matches_the_cpu_backend() {
         ("sh", &gg.sh, &gw.sh),
         ("means2d", &gg.means2d, &gw.means2d),
     ] {
-        let scale = max_abs(b);
-        let bad =
-            a.iter().zip(b.iter()).filter(|(x, y)| (*x - *y).abs() > 1e-3 * y.abs() + 1e-3 * scale).count();
-        assert!(bad as f64 <= 5e-3 * b.len() as f64, "{name}: {bad} of {} outside tolerance", b.len());
+        assert_grads_close(name, a, b);
     }
     // The statistics of that view: visibility identical on all but 0.5 %, norms as gradients.
     let (sv, sc) = (vk.stats().unwrap().into_owned(), {
@@ -997,10 +999,7 @@ fn head_weighted_step_matches_the_cpu_backend_and_scales_masked_pixels() {
         ("sh", &gg.sh, &gw.sh),
         ("means2d", &gg.means2d, &gw.means2d),
     ] {
-        let scale = max_abs(b);
-        let bad =
-            a.iter().zip(b.iter()).filter(|(x, y)| (*x - *y).abs() > 1e-3 * y.abs() + 1e-3 * scale).count();
-        assert!(bad as f64 <= 5e-3 * b.len() as f64, "{name}: {bad} of {} outside tolerance", b.len());
+        assert_grads_close(name, a, b);
     }
     // A mask of another size than the camera is refused, not read out of bounds.
     vk.set_pixel_weights(Some(PixelWeights { mask: Arc::new(HeadMask::empty(w, h + 1)), weight: 2.0 }));
