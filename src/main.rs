@@ -44,8 +44,8 @@ enum Command {
         /// For a `gaussians.ply`: each head's cloud is its Gaussian centres (`centres`, the
         /// reference), points drawn from its splats (`splats`), or `auto` (centres when there
         /// are enough for the clustering).
-        #[arg(long, default_value = "auto", value_parser = ["auto", "centres", "splats"])]
-        head_cloud: String,
+        #[arg(long, value_enum, default_value_t = wheat3dgs::phenotype::HeadCloud::Auto)]
+        head_cloud: wheat3dgs::phenotype::HeadCloud,
         /// Output `heads.csv`.
         #[arg(long)]
         out: PathBuf,
@@ -200,42 +200,8 @@ enum Command {
         /// Result folder (created).
         #[arg(long)]
         out: PathBuf,
-        /// TOML file whose [pipeline] table (and rig.id) gives the settings; flags override it.
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// Training steps (default: the config's pipeline.steps, else 2000).
-        #[arg(long)]
-        steps: Option<u64>,
-        /// Training backend: cpu or vulkan (default: the config's, else cpu).
-        #[arg(long)]
-        backend: Option<String>,
-        /// Hard cap on the number of Gaussians.
-        #[arg(long)]
-        max_gaussians: Option<usize>,
-        /// Seed of every stage (default: the config's pipeline.seed, else 0).
-        #[arg(long)]
-        seed: Option<u64>,
-        /// 2D detector: classical or yolov5-onnx (models from the config's [pipeline.perceive]).
-        #[arg(long)]
-        detector: Option<String>,
-        /// Keep the dataset's masks when every training view has some.
-        #[arg(long)]
-        reuse_masks: bool,
-        /// Segment from the simulator's gt/masks (isolates the detector; simulated datasets only).
-        #[arg(long)]
-        gt_masks: bool,
-        /// Redo every stage.
-        #[arg(long)]
-        force: bool,
-        /// Rig id of the summary's msg_id (default: the config's rig.id, else "local").
-        #[arg(long)]
-        rig_id: Option<String>,
-        /// Scan id (default: the dataset folder's name).
-        #[arg(long)]
-        scan_id: Option<String>,
-        /// Capture time, RFC 3339 (default: the newest image's modification time).
-        #[arg(long)]
-        captured_at: Option<String>,
+        #[command(flatten)]
+        args: wheat3dgs::pipeline::cli::ProcessArgs,
     },
     /// The daemon (what systemd starts): nightly scans on the schedule, processing, MQTT.
     Run {
@@ -389,37 +355,8 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Command::Process {
-            dataset,
-            out,
-            config,
-            steps,
-            backend,
-            max_gaussians,
-            seed,
-            detector,
-            reuse_masks,
-            gt_masks,
-            force,
-            rig_id,
-            scan_id,
-            captured_at,
-        } => {
+        Command::Process { dataset, out, args } => {
             use wheat3dgs::pipeline::{self, cli};
-            let args = cli::ProcessArgs {
-                config,
-                steps,
-                backend,
-                max_gaussians,
-                seed,
-                detector,
-                reuse_masks,
-                gt_masks,
-                force,
-                rig_id,
-                scan_id,
-                captured_at,
-            };
             let opts = cli::options_from_args(&args).map_err(|e| usage(e.to_string()))?;
             let outcome = pipeline::process(&dataset, &out, &opts).map_err(|e| match e {
                 e @ pipeline::PipelineError::Options(_) => usage(e.to_string()),
@@ -465,7 +402,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             train(&dataset, &out, steps, &backend, &device, max_gaussians, seed, image_cache_mb)
         }
         Command::Traits { heads_dir, head_cloud, out, plot, rows, seed } => {
-            traits(&heads_dir, &head_cloud, &out, plot, rows, seed)
+            traits(&heads_dir, head_cloud, &out, plot, rows, seed)
         }
         Command::Eval { what: EvalCommand::Traits { pred, reference, match_by, tolerance_cm, json } } => {
             eval_traits(&pred, &reference, &match_by, tolerance_cm, json)
@@ -530,7 +467,7 @@ fn simulate(preset: &str, out: &std::path::Path, seed: u64) -> anyhow::Result<Ex
 
 fn traits(
     heads_dir: &Path,
-    head_cloud: &str,
+    head_cloud: wheat3dgs::phenotype::HeadCloud,
     out: &Path,
     plot: Option<PathBuf>,
     rows: Option<PathBuf>,
@@ -544,11 +481,6 @@ fn traits(
     let t = std::time::Instant::now();
     let params = TraitParams::default();
     let measured = if heads_dir.is_file() {
-        let cloud = match head_cloud {
-            "centres" => wheat3dgs::phenotype::HeadCloud::Centres,
-            "splats" => wheat3dgs::phenotype::HeadCloud::Splats,
-            _ => wheat3dgs::phenotype::HeadCloud::Auto,
-        };
         let ply = wheat3dgs::splat::ply::load_ply(heads_dir)?;
         let Some(inst) = ply.instances else {
             anyhow::bail!(
@@ -559,7 +491,7 @@ fn traits(
         batch::measure_gaussian_heads(
             &ply.gaussians,
             &inst.labels,
-            cloud,
+            head_cloud,
             &params,
             plot.as_ref(),
             seed,

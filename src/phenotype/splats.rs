@@ -30,7 +30,7 @@ use crate::splat::Gaussians;
 pub const TRUNCATE_SIGMA: f64 = 1.5;
 
 /// Where a head's point cloud comes from (`[pipeline] head_cloud`).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum HeadCloud {
     /// The Gaussian centres, as the reference does.
@@ -75,7 +75,8 @@ pub fn centres(g: &Gaussians, members: &[usize]) -> Vec<[f64; 3]> {
 
 /// `n` points drawn from the Gaussians `members` of `g`: Gaussian `i` is chosen with probability
 /// proportional to `opacity × s1 × s2`, then a point is drawn from its normal distribution
-/// truncated at `truncate_sigma` (rejection). Gaussians with a non-finite or zero weight, or a
+/// truncated at `truncate_sigma` (rejection; values below 1 are taken as 1, so the rejection
+/// loop always accepts ~20 % of its draws). Gaussians with a non-finite or zero weight, or a
 /// degenerate rotation, are skipped; with none left the result is empty.
 pub fn sample_splats(
     g: &Gaussians,
@@ -120,7 +121,8 @@ pub fn sample_splats(
     if splats.is_empty() || n == 0 {
         return Vec::new();
     }
-    let limit = truncate_sigma * truncate_sigma;
+    // NaN and values below 1 become 1: a radius near 0 would make the rejection loop endless.
+    let limit = truncate_sigma.max(1.0).powi(2);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut out = Vec::with_capacity(n);
     while out.len() < n {

@@ -8,24 +8,45 @@ use time::OffsetDateTime;
 use super::{PipelineError, ProcessOptions, ProcessOutcome, StageStatus};
 use crate::config::PipelineConfig;
 
-/// The flags of `wheatd process` (all optional; flags override the config file).
-#[derive(Clone, Debug, Default)]
+/// The flags of `wheatd process` (all optional; flags override the config file). The binary
+/// flattens them into its `process` subcommand, so the help texts below are the CLI's.
+#[derive(Clone, Debug, Default, clap::Args)]
 pub struct ProcessArgs {
-    /// A TOML file with a `[pipeline]` table (e.g. the daemon config); `rig.id` is used when present.
+    /// TOML file whose [pipeline] table (and rig.id) gives the settings; flags override it.
+    #[arg(long)]
     pub config: Option<PathBuf>,
+    /// Training steps (default: the config's pipeline.steps, else 2000).
+    #[arg(long)]
     pub steps: Option<u64>,
+    /// Training backend: cpu or vulkan (default: the config's, else cpu).
+    #[arg(long)]
     pub backend: Option<String>,
+    /// Hard cap on the number of Gaussians.
+    #[arg(long)]
     pub max_gaussians: Option<usize>,
+    /// Seed of every stage (default: the config's pipeline.seed, else 0).
+    #[arg(long)]
     pub seed: Option<u64>,
+    /// 2D detector: classical or yolov5-onnx (models from the config's [pipeline.perceive]).
+    #[arg(long)]
     pub detector: Option<String>,
+    /// Keep the dataset's masks when every training view has some.
+    #[arg(long)]
     pub reuse_masks: bool,
-    /// Segment from the simulator's `gt/masks` instead of the detector's masks (an upper bound
-    /// that isolates the detector; simulated datasets only).
+    /// Segment from the simulator's gt/masks (isolates the detector; simulated datasets only).
+    #[arg(long)]
     pub gt_masks: bool,
+    /// Redo every stage.
+    #[arg(long)]
     pub force: bool,
+    /// Rig id of the summary's msg_id (default: the config's rig.id, else "local").
+    #[arg(long)]
     pub rig_id: Option<String>,
+    /// Scan id (default: the dataset folder's name).
+    #[arg(long)]
     pub scan_id: Option<String>,
-    /// RFC 3339.
+    /// Capture time, RFC 3339 (default: the newest image's modification time).
+    #[arg(long)]
     pub captured_at: Option<String>,
 }
 

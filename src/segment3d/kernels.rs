@@ -48,9 +48,6 @@ use crate::splat::tiles::{intersect, TileGrid, TILE};
 /// Label of a pixel that S1 skips.
 pub const NO_LABEL: u32 = u32::MAX;
 
-/// Margin of the `power` shortcut test, as in `splat::raster` (changes no result).
-const SKIP_MARGIN: f32 = 1e-3;
-
 /// Per-view renderer state (kernel S0): the visible Gaussians' stage-1 outputs and the sorted
 /// tile intersections, re-indexed to compact indices.
 #[derive(Clone, Debug, PartialEq)]
@@ -236,11 +233,7 @@ fn gather(vb: &ViewBuffers, t: usize, alpha_min: f32) -> Vec<Entry> {
                 cb: vb.conics[3 * c + 1],
                 cc: vb.conics[3 * c + 2],
                 op,
-                skip_below: if alpha_min > 0.0 {
-                    (alpha_min / op).ln() - SKIP_MARGIN
-                } else {
-                    f32::NEG_INFINITY
-                },
+                skip_below: crate::splat::raster::skip_below(alpha_min, op),
                 id: vb.ids[c],
             }
         })

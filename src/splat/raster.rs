@@ -54,6 +54,17 @@ struct Entry {
 /// relative, so 1e-3 keeps the shortcut strictly inside the region the exact test rejects.
 const SKIP_MARGIN: f32 = 1e-3;
 
+/// The power below which a Gaussian of opacity `op` certainly contributes less than
+/// `alpha_min` (`ln(alpha_min / op) - SKIP_MARGIN`; `-inf` when `alpha_min` is 0): the CPU
+/// shortcut of every compositing loop (the renderer here, the segmentation kernels).
+pub(crate) fn skip_below(alpha_min: f32, op: f32) -> f32 {
+    if alpha_min > 0.0 {
+        (alpha_min / op).ln() - SKIP_MARGIN
+    } else {
+        f32::NEG_INFINITY
+    }
+}
+
 impl Entry {
     /// `(dx, dy, power)` at pixel centre `(fx, fy)`.
     #[inline]
@@ -78,11 +89,7 @@ fn gather_tile(p: &Projected, isect: &Intersections, t: usize, alpha_min: f32) -
                 cb: p.conics[3 * i + 1],
                 cc: p.conics[3 * i + 2],
                 op,
-                skip_below: if alpha_min > 0.0 {
-                    (alpha_min / op).ln() - SKIP_MARGIN
-                } else {
-                    f32::NEG_INFINITY
-                },
+                skip_below: skip_below(alpha_min, op),
                 col: [p.colors[3 * i], p.colors[3 * i + 1], p.colors[3 * i + 2]],
             }
         })

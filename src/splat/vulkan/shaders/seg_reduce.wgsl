@@ -30,6 +30,24 @@ var<push_constant> pc: ReduceParams;
 
 const NONE: u32 = 0xffffffffu;
 
+// Where intersection entry `e`'s records live: its tile's record base `b`, the tile's
+// intersection count `nt`, the entry's index `j` in the tile, and the tile's label slots
+// `lo .. lo + ns` (record of slot s: rec[b + s nt + j]).
+struct EntryRef {
+    b: u32,
+    nt: u32,
+    j: u32,
+    lo: u32,
+    ns: u32,
+}
+
+fn entry_ref(e: u32) -> EntryRef {
+    let t = slot_tile[e];
+    let st = ranges[2u * t];
+    let lo = lab_off[t];
+    return EntryRef(tile_base[t], ranges[2u * t + 1u] - st, kk[e] - st, lo, lab_off[t + 1u] - lo);
+}
+
 @compute @workgroup_size(64)
 fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) li: u32) {
     let c = linear_group(wg, nwg) * 64u + li;
@@ -46,22 +64,16 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3
         // The smallest label above `last` with a nonzero record.
         var best = NONE;
         for (var e = e0; e < e1; e++) {
-            let t = slot_tile[e];
-            let st = ranges[2u * t];
-            let nt = ranges[2u * t + 1u] - st;
-            let j = kk[e] - st;
-            let lo = lab_off[t];
-            let ns = lab_off[t + 1u] - lo;
-            let b = tile_base[t];
-            for (var s = 0u; s < ns; s++) {
-                let l = tile_labels[lo + s];
+            let r = entry_ref(e);
+            for (var s = 0u; s < r.ns; s++) {
+                let l = tile_labels[r.lo + s];
                 if l >= best {
                     break;
                 }
                 if has_last && l <= last {
                     continue;
                 }
-                if rec[b + s * nt + j] > 0.0 {
+                if rec[r.b + s * r.nt + r.j] > 0.0 {
                     best = l;
                     break;
                 }
@@ -72,17 +84,11 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3
         }
         var sum = 0.0;
         for (var e = e0; e < e1; e++) {
-            let t = slot_tile[e];
-            let st = ranges[2u * t];
-            let nt = ranges[2u * t + 1u] - st;
-            let j = kk[e] - st;
-            let lo = lab_off[t];
-            let ns = lab_off[t + 1u] - lo;
-            let b = tile_base[t];
-            for (var s = 0u; s < ns; s++) {
-                let l = tile_labels[lo + s];
+            let r = entry_ref(e);
+            for (var s = 0u; s < r.ns; s++) {
+                let l = tile_labels[r.lo + s];
                 if l == best {
-                    sum += rec[b + s * nt + j];
+                    sum += rec[r.b + s * r.nt + r.j];
                     break;
                 }
                 if l > best {
