@@ -462,13 +462,13 @@ fn cli_classical_detect_is_deterministic_and_scored() {
     assert!(total > 0);
 }
 
-/// The classical detector on the `small` preset (seed 3, not one of the seeds 0 and 2 its score
-/// weights were fitted on), all 36 views, against `gt/masks`: heads at least half visible must
-/// be found with mask IoU >= 0.5; predictions on less visible heads are ignored. Measured at this
-/// commit: precision 0.700, recall 0.212, mean IoU 0.677 (tp 817, fp 350, fn 3035); before the
-/// wider hue window, brighter cores and ten-feature score: precision 0.512, recall 0.142. The
-/// thresholds below leave room for small changes of the simulator (0.05 precision, 0.02 recall,
-/// 0.05 IoU), not for a worse detector.
+/// The classical detector on the `small` preset (seed 3, not one of the datasets its built-in
+/// model was fitted on: `small` seeds 0 and 2, `plot` seed 0), all 36 views, against `gt/masks`:
+/// heads at least half visible must be found with mask IoU >= 0.5; predictions on less visible
+/// heads are ignored. Measured at this commit: precision 0.787, recall 0.451, mean IoU 0.707 (tp
+/// 1737, fp 469, fn 2115); the colour-threshold detector before the pixel and region forests:
+/// precision 0.700, recall 0.212. The thresholds below leave room for small changes of the
+/// simulator (0.05 precision, 0.03 recall, 0.05 IoU), not for a worse detector.
 #[test]
 fn classical_detector_on_small_preset_meets_precision_and_recall() {
     let dir = tempfile::tempdir().unwrap();
@@ -496,9 +496,9 @@ fn classical_detector_on_small_preset_meets_precision_and_recall() {
 }
 
 /// Thresholds of the classical detector on `small` seed 3 (measured values in the test's doc).
-const PRECISION_MIN: f64 = 0.65;
-const RECALL_MIN: f64 = 0.19;
-const IOU_MIN: f64 = 0.62;
+const PRECISION_MIN: f64 = 0.74;
+const RECALL_MIN: f64 = 0.42;
+const IOU_MIN: f64 = 0.65;
 
 #[test]
 fn tiny_models_match_their_generator() {

@@ -97,8 +97,8 @@ fn process_on_tiny_writes_every_contract_file() {
 }
 
 /// Plausibility against the simulator's ground truth. Measured on `tiny` seed 1 with 200 CPU
-/// steps (8 300 Gaussians, held-out PSNR 26.0 dB): the classical detector finds 59 instances
-/// in 36 views of 160 x 121 px (17 true positives against gt/masks), and the 3D stage finds no
+/// steps (8 300 Gaussians, held-out PSNR 26.0 dB): the classical detector finds 209 instances
+/// in 36 views of 160 x 121 px (85 true positives against gt/masks), and the 3D stage finds no
 /// head — even from the ground-truth masks (`--gt-masks`): a model this short does not
 /// reconstruct heads a few pixels wide. Trait accuracy is therefore measured on `small` with
 /// longer training (the figures in the report), not here; this test checks that the

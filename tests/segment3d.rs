@@ -456,15 +456,16 @@ fn end_to_end_on_small_with_ground_truth_masks() {
 
 /// End to end on `small` with the stand-in model and the masks of the classical detector
 /// (`wheatd detect`'s default, [`wheat3dgs::perceive::detect_dataset`]) as input, scored against
-/// the ground truth of the held-out views. The classical detector misses shaded heads on `small`
-/// (measured: 1 422 instances in 36 views, 1 046 of them matching one of 3 819 visible
-/// ground-truth masks: recall 0.27, precision 0.74), which bounds what the 3D stage can recover;
-/// what it does recover must be right.
+/// the ground truth of the held-out views. The classical detector finds about 60 % of the visible
+/// heads per view on `small` (measured: 2 779 instances in 36 views, 2 248 of them matching one of
+/// 3 819 visible ground-truth masks: recall 0.59, precision 0.81); across 30 views most heads are
+/// found in enough of them for the 3D stage.
 ///
-/// Measured (association seed 0): 51 heads, 47 of them pure in 3D; held-out pixel precision
-/// 0.86, recall 0.44, F1 0.58; instance precision 0.92, recall 0.40; heads precision 0.98,
-/// recall 0.42, 3 merged. Asserted: pixel precision >= 0.75 and F1 >= 0.45, head precision >= 0.9
-/// and recall >= 0.3, >= 85 % of the heads pure.
+/// Measured (association seed 0): 111 heads, all pure in 3D; held-out pixel precision 0.86,
+/// recall 0.71, F1 0.78; instance precision 0.83, recall 0.75; heads precision 0.91, recall
+/// 0.84 (101 of 120), 5 merged (the colour-threshold detector before: 51 heads, pixel F1 0.58,
+/// heads recall 0.42). Asserted: pixel precision >= 0.8 and F1 >= 0.7, head precision >= 0.85
+/// and recall >= 0.75, >= 85 % of the heads pure.
 #[test]
 fn end_to_end_on_small_with_detected_masks() {
     let root = sim_dataset(Preset::Small);
@@ -486,8 +487,8 @@ fn end_to_end_on_small_with_detected_masks() {
     );
     assert_eq!(seg.params.masks, MaskSource::Detected);
     assert!(seg.stats.masks > 0);
-    assert!(r.pixel.precision >= 0.75 && r.pixel.f1 >= 0.45, "{:?}", r.pixel);
-    assert!(r.heads.precision >= 0.9 && r.heads.recall >= 0.3, "{:?}", r.heads);
+    assert!(r.pixel.precision >= 0.8 && r.pixel.f1 >= 0.7, "{:?}", r.pixel);
+    assert!(r.heads.precision >= 0.85 && r.heads.recall >= 0.75, "{:?}", r.heads);
     assert!(pure as f64 >= 0.85 * predicted as f64, "{pure} of {predicted} predicted heads pure");
 }
 
