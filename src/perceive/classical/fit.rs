@@ -29,9 +29,19 @@ use crate::store::masks::ViewMasks;
 /// the source pixel under each pixel's centre), and each id's visibility.
 pub fn gt_labels(gt: &ViewMasks, w: usize, h: usize) -> Result<(Vec<u32>, HashMap<u32, f64>), PerceiveError> {
     let (gw, gh) = (gt.width as usize, gt.height as usize);
+    if gw == 0 || gh == 0 {
+        return Err(PerceiveError::Config(format!("gt masks of {}: empty frame {gw} x {gh}", gt.view)));
+    }
     let mut full = vec![0u32; gw * gh];
     let mut vis = HashMap::new();
     for inst in &gt.instances {
+        let (sw, sh) = (inst.segmentation.width() as usize, inst.segmentation.height() as usize);
+        if (sw, sh) != (gw, gh) {
+            return Err(PerceiveError::Config(format!(
+                "gt masks of {}: instance {} is {sw} x {sh}, expected {gw} x {gh}",
+                gt.view, inst.id
+            )));
+        }
         for (i, b) in inst.segmentation.decode()?.into_iter().enumerate() {
             if b {
                 full[i] = inst.id;

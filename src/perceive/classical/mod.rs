@@ -33,8 +33,16 @@
 //! Fitting (`scripts/fit_classical.py`, scikit-learn; needs only annotated images in the dataset
 //! layout): pixel samples are every pixel of a required head and four times as many background
 //! pixels drawn with a fixed seed; region samples are all candidates of steps 2–3 under the fitted
-//! pixel forest, labelled by their best mask IoU. The built-in model was fitted on the `small`
-//! preset seeds 0 and 2 (all views), so seeds 1 and 3 are held out.
+//! pixel forest, labelled by their best mask IoU. The built-in model (150 pixel trees of 31
+//! leaves, 200 region trees of 15; 0.6 MB of JSON) was fitted on 3.9 million pixel and 79 000
+//! region samples from all views of `small` seeds 0 and 2 and `plot` seed 0 (so `small` seeds 1
+//! and 3 and `plot` seed 1 are held out), about 5 minutes on 2 cores:
+//!
+//! ```text
+//! wheatd simulate --preset small --seed 0 --out small0   # also --seed 2 -> small2,
+//! wheatd simulate --preset plot --seed 0 --out plot0     # and plot seed 0
+//! python3 scripts/fit_classical.py --out src/perceive/classical/model.json small0 small2 plot0
+//! ```
 //!
 //! Measured on the simulator (release build, all 36 views, heads at least half visible, a
 //! match at mask IoU 0.5 or more; see `tests/detect.rs`), held-out datasets: `small` seed 1
@@ -473,12 +481,18 @@ pub struct Analysis {
     pub candidates: Vec<(Candidate, [f32; REGION_FEATURES])>,
 }
 
+/// Pixels of a `w`-wide working frame per pixel of a `reference_width` frame, and `min_area` in
+/// pixels of the working frame (at least 1).
+fn area_scale(c: &ClassicalConfig, w: usize) -> (f32, usize) {
+    let scale = (w as f32 / c.reference_width as f32).powi(2);
+    (scale, ((c.min_area as f32 * scale).round() as usize).max(1))
+}
+
 /// Steps 1–3 (without the region score) of the working frame `work`.
 pub fn analyse(pixel: &Forest, work: &RgbImage, c: &ClassicalConfig) -> Analysis {
     let features = PixelFeatures::new(work);
     let prob = probability_map(pixel, &features, lowest_level(c));
-    let scale = (features.w as f32 / c.reference_width as f32).powi(2);
-    let min_px = ((c.min_area as f32 * scale).round() as usize).max(1);
+    let (scale, min_px) = area_scale(c, features.w);
     let cands = candidates(&prob, features.w, features.h, c, None, true, min_px);
     let candidates = cands
         .into_par_iter()
@@ -551,8 +565,7 @@ impl Detector for ClassicalDetector {
         let work = reduced.as_ref().unwrap_or(img);
         let a = analyse(&self.model.pixel, work, c);
         let (w, h) = (a.features.w, a.features.h);
-        let scale = (w as f32 / c.reference_width as f32).powi(2);
-        let min_px = ((c.min_area as f32 * scale).round() as usize).max(1);
+        let (scale, min_px) = area_scale(c, w);
         let scored: Vec<(Candidate, f32)> = a
             .candidates
             .into_par_iter()
