@@ -474,10 +474,10 @@ fn ring_mean(val: &[f32], w: usize, h: usize, pixels: &[usize]) -> Option<f32> {
     (n > 0).then(|| (sum / n as f64) as f32)
 }
 
-/// Step 1–2 of a working frame: features, probabilities and candidates with their features.
+/// Steps 1–2 of a working frame: its features and the candidates with their region features
+/// (the pixel probabilities are summarised in the latter).
 pub struct Analysis {
     pub features: PixelFeatures,
-    pub prob: Vec<f32>,
     pub candidates: Vec<(Candidate, [f32; REGION_FEATURES])>,
 }
 
@@ -501,7 +501,7 @@ pub fn analyse(pixel: &Forest, work: &RgbImage, c: &ClassicalConfig) -> Analysis
             (cand, x)
         })
         .collect();
-    Analysis { features, prob, candidates }
+    Analysis { features, candidates }
 }
 
 /// Step 4: the best candidates whose overlap with better ones is at most `max_overlap`, each
