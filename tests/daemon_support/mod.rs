@@ -125,7 +125,11 @@ pub fn write_preset_config(
     url: &str,
     extra: &str,
 ) -> PathBuf {
-    let mut text = wheat3dgs::daemon::demo::simulated_config_toml(preset, seed, &root.join("store"), url);
+    let text = wheat3dgs::daemon::demo::simulated_config_toml(preset, seed, &root.join("store"), url);
+    // The simulated config's night starts at 22:00 UTC: run between then and 05:00, `wheatd
+    // run` would catch that night up and scan. Tests get a night whose window closed 11 h ago.
+    let now = time::OffsetDateTime::now_utc();
+    let mut text = with_schedule(&text, now + time::Duration::hours(12), now + time::Duration::hours(13));
     text.push('\n');
     text.push_str(extra);
     let path = root.join("wheatd.toml");
@@ -136,23 +140,28 @@ pub fn write_preset_config(
 /// `[capture]` with short timeouts (the mocks run on the real clock).
 pub const FAST_CAPTURE: &str = "[capture]\ntimeout_ms = 300\nretries = 2\nmin_cameras = 9\noffline_after_s = 1.0\nreconnect_min_s = 0.2\nreconnect_max_s = 1.0\n";
 
+/// `text` with its `[schedule]` replaced by one starting daily at `start`'s UTC hour and minute,
+/// its window ending at `end`'s.
+fn with_schedule(text: &str, start: time::OffsetDateTime, end: time::OffsetDateTime) -> String {
+    let at = text.find("[schedule]\n").expect("a [schedule] table");
+    let window = at + text[at..].find("window_end = ").expect("schedule.window_end");
+    let line_end = window + text[window..].find('\n').unwrap_or(text.len() - window);
+    let block = format!(
+        "[schedule]\ncron = \"{} {} * * *\"\ntimezone = \"UTC\"\nwindow_end = \"{:02}:{:02}\"",
+        start.minute(),
+        start.hour(),
+        end.hour(),
+        end.minute()
+    );
+    format!("{}{block}{}", &text[..at], &text[line_end..])
+}
+
 /// Replaces the `[schedule]` of a config with one whose last start was a minute ago (UTC)
 /// and whose window is open for three more hours: `wheatd run` catches it up at once.
 pub fn catch_up_now(config: &Path) {
     let now = time::OffsetDateTime::now_utc() - time::Duration::minutes(1);
-    let end = now + time::Duration::hours(3);
     let text = std::fs::read_to_string(config).unwrap();
-    let text = text.replace(
-        "[schedule]\ncron = \"0 22 * * *\"\ntimezone = \"UTC\"\nwindow_end = \"05:00\"",
-        &format!(
-            "[schedule]\ncron = \"{} {} * * *\"\ntimezone = \"UTC\"\nwindow_end = \"{:02}:{:02}\"",
-            now.minute(),
-            now.hour(),
-            end.hour(),
-            end.minute()
-        ),
-    );
-    std::fs::write(config, text).unwrap();
+    std::fs::write(config, with_schedule(&text, now, now + time::Duration::hours(3))).unwrap();
 }
 
 /// The daemon's state database.
