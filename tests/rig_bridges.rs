@@ -4,7 +4,7 @@
 //! stale replies, timeout, failure exit codes and unparsable output. Every wait is bounded;
 //! nothing asserts on wall-clock time.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::mpsc;
 use std::sync::Arc;
 use std::time::Duration;
@@ -209,13 +209,13 @@ fn command_rig(dir: &Path, mode: &str) -> CommandRig {
     let path = dir.join("rigctl");
     if !path.exists() {
         std::fs::write(&path, SCRIPT).expect("write script");
-        let mut perm = std::fs::metadata(&path).expect("meta").permissions();
-        std::os::unix::fs::PermissionsExt::set_mode(&mut perm, 0o755);
-        std::fs::set_permissions(&path, perm).expect("chmod");
     }
+    // The script runs through /bin/sh rather than being executed itself: a file this process
+    // has just written can still be open for writing in a child forked by a parallel test,
+    // and exec'ing it then fails with ETXTBSY ("Text file busy").
     let s = CommandRigSettings {
-        program: path,
-        args: vec![mode.to_string()],
+        program: PathBuf::from("/bin/sh"),
+        args: vec![path.display().to_string(), mode.to_string()],
         query_timeout_s: 10.0,
         travel_min_m: [0.0, 0.0, 0.0],
         travel_max_m: [3.0, 10.0, 3.0],

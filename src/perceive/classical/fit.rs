@@ -32,16 +32,10 @@ pub fn gt_labels(gt: &ViewMasks, w: usize, h: usize) -> Result<(Vec<u32>, HashMa
     if gw == 0 || gh == 0 {
         return Err(PerceiveError::Config(format!("gt masks of {}: empty frame {gw} x {gh}", gt.view)));
     }
+    gt.validate().map_err(|e| PerceiveError::Config(format!("gt masks of {}: {e}", gt.view)))?;
     let mut full = vec![0u32; gw * gh];
     let mut vis = HashMap::new();
     for inst in &gt.instances {
-        let (sw, sh) = (inst.segmentation.width() as usize, inst.segmentation.height() as usize);
-        if (sw, sh) != (gw, gh) {
-            return Err(PerceiveError::Config(format!(
-                "gt masks of {}: instance {} is {sw} x {sh}, expected {gw} x {gh}",
-                gt.view, inst.id
-            )));
-        }
         for (i, b) in inst.segmentation.decode()?.into_iter().enumerate() {
             if b {
                 full[i] = inst.id;
@@ -173,6 +167,19 @@ mod tests {
         let set: Vec<usize> = (0..24).filter(|&i| lab[i] == 7).collect();
         assert_eq!(set, vec![8, 9]);
         assert_eq!(vis[&7], 0.8);
+    }
+
+    #[test]
+    fn gt_masks_of_the_wrong_size_or_an_empty_frame_are_errors() {
+        let mut gt = gt_one_head(12, 8, 1.0);
+        gt.width = 10;
+        let e = gt_labels(&gt, 6, 4).unwrap_err().to_string();
+        assert!(e.contains("gt masks of v") && e.contains("expected [8, 10]"), "{e}");
+        let mut gt = gt_one_head(12, 8, 1.0);
+        gt.width = 0;
+        gt.instances.clear();
+        let e = gt_labels(&gt, 6, 4).unwrap_err().to_string();
+        assert!(e.contains("empty frame 0 x 8"), "{e}");
     }
 
     #[test]
