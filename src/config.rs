@@ -14,23 +14,8 @@ use wheat3dgs_hal::{MockCameraFaults, MockRigConfig, PixelFormat};
 use crate::geometry::{Intrinsics, Pose};
 use crate::store::plot::{Bounds, PlotInfo, RowInfo};
 
-/// One problem in a config file, tied to the key path it concerns.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct ConfigIssue {
-    /// Dotted key path, e.g. `rig.cameras[2].intrinsics.fx` (empty for whole-file problems).
-    pub path: String,
-    pub message: String,
-}
-
-impl fmt::Display for ConfigIssue {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        if self.path.is_empty() {
-            write!(f, "{}", self.message)
-        } else {
-            write!(f, "{}: {}", self.path, self.message)
-        }
-    }
-}
+pub use wheat3dgs_core::ConfigIssue;
+pub use wheat3dgs_pipeline::config::{PipelineConfig, SplatBackend, DEFAULT_HEAD_WEIGHT};
 
 /// Why a config could not be used: every issue found, each naming its key path.
 #[derive(Debug, thiserror::Error)]
@@ -318,75 +303,6 @@ impl Default for CaptureConfig {
     }
 }
 
-/// Default of `pipeline.head_weight`: on `small` (500 steps, gt masks for the 3D stage) 4
-/// gave 25 measured heads against 21 unweighted, held-out mask IoU 0.213 against 0.160, at the
-/// same held-out PSNR (23.46 dB).
-pub const DEFAULT_HEAD_WEIGHT: f32 = 4.0;
-
-/// Splat training backend.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum SplatBackend {
-    Vulkan,
-    Cpu,
-}
-
-#[derive(Clone, Debug, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct PipelineConfig {
-    pub splat_backend: SplatBackend,
-    pub steps: u32,
-    /// Hard cap on the number of Gaussians (edge memory budget); 0 = the reference's adaptive rule.
-    pub max_gaussians: u32,
-    /// Images are downscaled by this factor before training (1 = full resolution).
-    pub downscale: u32,
-    pub seed: u64,
-    /// Datasets processed at the same time by the daemon (each is CPU/GPU heavy).
-    pub max_concurrent: u32,
-    /// 2D detection and segmentation (`[pipeline.perceive]`, the `[perceive]` table of
-    /// `wheatd detect --config`): detector, segmenter, model files, thresholds.
-    pub perceive: crate::perceive::PerceiveConfig,
-    /// Keep a dataset's existing masks instead of detecting again (datasets that come with
-    /// masks, e.g. the paper's release layout).
-    pub reuse_masks: bool,
-    /// Cleaning and trait extraction (`[pipeline.traits]`, reference defaults).
-    pub traits: crate::phenotype::TraitParams,
-    /// A head's point cloud for trait extraction: `centres` (the reference: its Gaussian
-    /// centres), `splats` (points drawn from its Gaussians, for coarse reconstructions) or `auto`
-    /// (centres when the head has at least 4 × `traits.hdbscan_min_cluster_size` Gaussians).
-    pub head_cloud: crate::phenotype::HeadCloud,
-    /// Factor of the training loss gradient inside the detected head masks (1 = the
-    /// reference's unweighted loss); see `splat::train::weights`.
-    pub head_weight: f32,
-    /// Backend of the 3D segmentation's contribution accumulation: `cpu` (the reference, the
-    /// default) or `vulkan` (falls back to `cpu` with a warning without a device).
-    pub segment_backend: crate::segment3d::SegmentBackend,
-    /// Initial points of a dataset without sparse points (the rig's own scans): `stereo`
-    /// (plane-sweep stereo on the calibrated views) or `random` (the reference: seeded random
-    /// points in the plot bounds).
-    pub init_without_points: crate::splat::train::init::NoPointsInit,
-}
-
-impl Default for PipelineConfig {
-    fn default() -> Self {
-        Self {
-            splat_backend: SplatBackend::Vulkan,
-            steps: 7000,
-            max_gaussians: 0,
-            downscale: 1,
-            seed: 0,
-            max_concurrent: 1,
-            perceive: crate::perceive::PerceiveConfig::default(),
-            reuse_masks: false,
-            traits: crate::phenotype::TraitParams::default(),
-            head_cloud: crate::phenotype::HeadCloud::default(),
-            head_weight: DEFAULT_HEAD_WEIGHT,
-            segment_backend: crate::segment3d::SegmentBackend::Cpu,
-            init_without_points: crate::splat::train::init::NoPointsInit::Stereo,
-        }
-    }
-}
-
 #[derive(Clone, Debug, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MqttConfig {
@@ -479,13 +395,8 @@ impl Config {
             push("logging.level".into(), e);
         }
 
-        if self.rig.id.is_empty()
-            || !self.rig.id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
-        {
-            push(
-                "rig.id".into(),
-                format!("must be non-empty letters, digits, '-' or '_', found {:?}", self.rig.id),
-            );
+        if let Err(e) = wheat3dgs_core::ids::check_id("rig id", &self.rig.id) {
+            push("rig.id".into(), format!("{}, found {:?}", e.reason, self.rig.id));
         }
         if self.rig.cameras.is_empty() {
             push("rig.cameras".into(), "at least one camera is required".into());
@@ -523,7 +434,7 @@ impl Config {
                     }
                     if let Some(f) = &c.faults {
                         for i in f.validate() {
-                            push(format!("{p}.faults.{}", i.key), i.message);
+                            push(format!("{p}.faults.{}", i.path), i.message);
                         }
                     }
                 }
@@ -565,7 +476,7 @@ impl Config {
         }
         if let Some(f) = &m.mock {
             for i in f.validate() {
-                push(format!("rig.motion.mock.{}", i.key), i.message);
+                push(format!("rig.motion.mock.{}", i.path), i.message);
             }
         }
 
@@ -574,11 +485,8 @@ impl Config {
         }
         for (i, pl) in self.plots.iter().enumerate() {
             let p = format!("plots[{i}]");
-            if pl.id.is_empty() || !pl.id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
-                push(
-                    format!("{p}.id"),
-                    format!("must be non-empty letters, digits, '-' or '_', found {:?}", pl.id),
-                );
+            if let Err(e) = wheat3dgs_core::ids::check_id("plot id", &pl.id) {
+                push(format!("{p}.id"), format!("{}, found {:?}", e.reason, pl.id));
             }
             if let Some(j) = self.plots[..i].iter().position(|o| o.id == pl.id) {
                 push(format!("{p}.id"), format!("plot id {:?} already used by plots[{j}]", pl.id));
@@ -623,36 +531,13 @@ impl Config {
             }
         }
 
-        let s = &self.schedule;
-        if let Err(e) = validate_cron(&s.cron) {
-            push("schedule.cron".into(), e);
-        }
-        if s.timezone.is_empty() || !(s.timezone == "UTC" || s.timezone.contains('/')) {
-            push(
-                "schedule.timezone".into(),
-                format!("expected an IANA zone like \"Europe/Zurich\" or \"UTC\", found {:?}", s.timezone),
-            );
-        }
-        // Shape problems are reported above; this adds what only the scheduler knows (unknown
-        // zone names, patterns that never occur), once per key.
-        let tz_shape_ok = !s.timezone.is_empty() && (s.timezone == "UTC" || s.timezone.contains('/'));
-        if let Err(e) = crate::daemon::schedule::Schedule::from_config(s) {
-            let shape_ok = match e.key {
-                "schedule.cron" => validate_cron(&s.cron).is_ok(),
-                "schedule.timezone" => tz_shape_ok,
-                _ => parse_hh_mm(&s.window_end).is_some(),
-            };
-            if shape_ok {
-                push(e.key.into(), e.message);
-            }
-        }
-        if parse_hh_mm(&s.window_end).is_none() {
-            push("schedule.window_end".into(), format!("expected HH:MM, found {:?}", s.window_end));
+        for i in crate::daemon::schedule::validate(&self.schedule) {
+            push(i.key.into(), i.message);
         }
 
         let c = &self.capture;
         for i in c.camera_config().validate() {
-            push(format!("capture.{}", i.key), i.message);
+            push(format!("capture.{}", i.path), i.message);
         }
         if c.timeout_ms == 0 {
             push("capture.timeout_ms".into(), "must be > 0".into());
@@ -695,18 +580,9 @@ impl Config {
             }
         }
 
-        let pi = &self.pipeline;
-        if pi.steps == 0 {
-            push("pipeline.steps".into(), "must be > 0".into());
-        }
-        if pi.downscale == 0 {
-            push("pipeline.downscale".into(), "must be >= 1".into());
-        }
-        for i in crate::pipeline::validate_pipeline(self) {
+        for i in self.pipeline.validate() {
+            let i = i.under("pipeline");
             push(i.path, i.message);
-        }
-        if pi.max_concurrent == 0 {
-            push("pipeline.max_concurrent".into(), "must be >= 1".into());
         }
 
         let mq = &self.mqtt;
@@ -759,58 +635,6 @@ fn validate_intrinsics(p: &str, k: &Intrinsics, push: &mut impl FnMut(String, St
     }
 }
 
-/// `HH:MM` → minutes after midnight.
-pub fn parse_hh_mm(s: &str) -> Option<u32> {
-    let (h, m) = s.split_once(':')?;
-    if h.len() != 2 || m.len() != 2 {
-        return None;
-    }
-    let (h, m): (u32, u32) = (h.parse().ok()?, m.parse().ok()?);
-    (h < 24 && m < 60).then_some(h * 60 + m)
-}
-
-/// Checks the shape of a five-field cron expression: each field `*`, a number, a range `a-b`,
-/// a step `*/n` or `a-b/n`, or a comma list of those, within the field's bounds.
-fn validate_cron(expr: &str) -> Result<(), String> {
-    const FIELDS: [(&str, u32, u32); 5] = [
-        ("minute", 0, 59),
-        ("hour", 0, 23),
-        ("day of month", 1, 31),
-        ("month", 1, 12),
-        ("day of week", 0, 7),
-    ];
-    let parts: Vec<&str> = expr.split_whitespace().collect();
-    if parts.len() != 5 {
-        return Err(format!(
-            "expected 5 fields (minute hour day month weekday), found {} in {expr:?}",
-            parts.len()
-        ));
-    }
-    for (part, (name, lo, hi)) in parts.iter().zip(FIELDS) {
-        for item in part.split(',') {
-            let (range, step) = match item.split_once('/') {
-                Some((r, s)) => (r, Some(s)),
-                None => (item, None),
-            };
-            if let Some(s) = step {
-                if !s.parse::<u32>().is_ok_and(|s| s > 0) {
-                    return Err(format!("{name} field {part:?}: bad step {s:?}"));
-                }
-            }
-            if range == "*" {
-                continue;
-            }
-            let (a, b) = range.split_once('-').unwrap_or((range, range));
-            let in_bounds = |x: &str| x.parse::<u32>().ok().filter(|v| (lo..=hi).contains(v));
-            match (in_bounds(a), in_bounds(b)) {
-                (Some(a), Some(b)) if a <= b => {}
-                _ => return Err(format!("{name} field {part:?}: expected values in {lo}..={hi}")),
-            }
-        }
-    }
-    Ok(())
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -823,24 +647,5 @@ mod tests {
                 panic!("{e}");
             }
         }
-    }
-
-    #[test]
-    fn cron_shapes() {
-        for ok in ["0 22 * * *", "*/15 20-23,0-4 * * 1-5", "30 1 1 1 0"] {
-            assert_eq!(validate_cron(ok), Ok(()), "{ok}");
-        }
-        for bad in
-            ["0 22 * *", "60 22 * * *", "0 25 * * *", "0 22 * * 8", "*/0 * * * *", "a * * * *", "5-2 * * * *"]
-        {
-            assert!(validate_cron(bad).is_err(), "{bad}");
-        }
-    }
-
-    #[test]
-    fn hh_mm() {
-        assert_eq!(parse_hh_mm("05:30"), Some(330));
-        assert_eq!(parse_hh_mm("24:00"), None);
-        assert_eq!(parse_hh_mm("5:30"), None);
     }
 }

@@ -1,19 +1,22 @@
-//! wheat3dgs: the pipeline library behind the `wheatd` edge daemon.
+//! wheat3dgs: the `wheatd` app — config composition, the daemon, cameras, rig bridges and MQTT
+//! publishing — over the stage crates of the workspace.
 //!
-//! See `ARCHITECTURE.md` for the map. Each module owns one stage and its types; the binary
-//! (`src/main.rs`) is a thin clap layer over these modules.
+//! See `ARCHITECTURE.md` for the map. The stage crates are re-exported under their module names
+//! (`wheat3dgs::splat` is `wheat3dgs_splat`), so the binary, the integration tests and tools
+//! have one path to every stage; the dependency graph itself is in the crates' `Cargo.toml`.
 
 pub mod cameras;
 pub mod config;
 pub mod daemon;
-pub mod geometry;
-pub mod perceive;
-pub mod phenotype;
-pub mod pipeline;
 pub mod publish;
-pub mod report;
 pub mod rig;
-pub mod segment3d;
-pub mod sim;
-pub mod splat;
-pub mod store;
+pub mod sqlite;
+
+pub use wheat3dgs_core::{geometry, store};
+pub use wheat3dgs_perceive as perceive;
+pub use wheat3dgs_phenotype as phenotype;
+pub use wheat3dgs_pipeline as pipeline;
+pub use wheat3dgs_pipeline::report;
+pub use wheat3dgs_segment3d as segment3d;
+pub use wheat3dgs_sim as sim;
+pub use wheat3dgs_splat as splat;

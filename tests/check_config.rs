@@ -66,11 +66,62 @@ fn each_bad_value_is_named_by_its_key_path() {
 
 #[test]
 fn several_errors_give_one_line_each() {
-    let text = demo().replacen("steps = 2000", "steps = 0", 1).replacen("downscale = 1", "downscale = 0", 1);
+    let text = demo().replacen("steps = 2000", "steps = 0", 1).replacen(
+        "seed = 1\n",
+        "seed = 1\nmax_concurrent = 0\n",
+        1,
+    );
     let (code, out, _) = run(&text);
     assert_eq!(code, 2);
     assert_eq!(out.lines().count(), 2, "{out}");
-    assert!(out.contains("pipeline.steps") && out.contains("pipeline.downscale"), "{out}");
+    assert!(out.contains("pipeline.steps") && out.contains("pipeline.max_concurrent"), "{out}");
+}
+
+/// One error in every section, `[pipeline.perceive]` included: every one is reported, one line
+/// each, exit 2 (a bad detector setting must not wait for the night's first plot).
+#[test]
+fn one_error_in_each_section_all_reported() {
+    let edits: &[(&str, &str, &str)] = &[
+        ("tolerance_m = 0.005", "tolerance_m = -1.0", "rig.motion.tolerance_m"),
+        ("number = 2\n", "number = 1\n", "rig.cameras[1].number"),
+        ("window_end = \"05:00\"", "window_end = \"5 am\"", "schedule.window_end"),
+        ("exposure_us = 2000.0", "exposure_us = -5.0", "capture.exposure_us"),
+        ("steps = 2000", "steps = 0", "pipeline.steps"),
+        ("url = \"mqtt://127.0.0.1:1883\"", "url = \"http://x\"", "mqtt.url"),
+        ("min_free_gb = 1.0", "min_free_gb = -1.0", "storage.min_free_gb"),
+        ("preset = \"small\"", "preset = \"huge\"", "simulation.preset"),
+        ("level = \"info\"", "level = \"wheat3dgs=loud\"", "logging.level"),
+    ];
+    let mut text = demo();
+    for (from, to, _) in edits {
+        assert!(text.contains(from), "fixture lost {from:?}");
+        text = text.replacen(from, to, 1);
+    }
+    text.push_str(
+        "\n[pipeline.perceive]\ndetector = \"yolov5-onnx\"\n[pipeline.perceive.classical]\nmin_score = 1.5\n",
+    );
+    let (code, out, err) = run(&text);
+    assert_eq!(code, 2, "{out}{err}");
+    let mut keys: Vec<&str> = edits.iter().map(|e| e.2).collect();
+    keys.extend(["pipeline.perceive.yolo.model", "pipeline.perceive.classical.min_score"]);
+    for key in &keys {
+        assert!(out.lines().any(|l| l.contains(key)), "no line names {key}: {out}");
+    }
+    assert_eq!(out.lines().count(), keys.len(), "{out}");
+}
+
+/// A model file the chosen detector needs is checked before any capture.
+#[test]
+fn missing_perceive_model_file_is_a_config_error() {
+    let text = format!(
+        "{}\n[pipeline.perceive]\ndetector = \"yolov5-onnx\"\n[pipeline.perceive.yolo]\nmodel = \"/nonexistent/yolo.onnx\"\n",
+        demo()
+    );
+    let (code, out, _) = run(&text);
+    assert_eq!(code, 2, "{out}");
+    let line =
+        out.lines().find(|l| l.contains("pipeline.perceive.yolo.model")).unwrap_or_else(|| panic!("{out}"));
+    assert!(line.contains("/nonexistent/yolo.onnx") && line.contains("not found"), "{line}");
 }
 
 #[test]

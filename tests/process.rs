@@ -125,7 +125,7 @@ fn heads_and_accuracy_are_consistent_with_ground_truth() {
     assert_eq!(a.traits.pairs.len() + a.traits.unmatched_reference_ids.len(), gt.len());
     // The detector was scored against gt/masks and found some true heads.
     let d = a.detection.as_ref().expect("detector scored against gt/masks");
-    assert!(d["tp"].as_u64().is_some_and(|tp| tp > 0), "{d}");
+    assert!(d.tp > 0, "{d:?}");
     // The held-out masks were evaluated (six held-out views with ground truth).
     let m = a.masks.as_ref().unwrap_or_else(|| panic!("{:?}", a.masks_error));
     assert_eq!(m.views.len(), 6);

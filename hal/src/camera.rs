@@ -495,7 +495,7 @@ mod tests {
             roi: Some(Roi { x: 0, y: 0, width: 0, height: 0 }),
             ..Default::default()
         };
-        let keys: Vec<String> = bad.validate().into_iter().map(|i| i.key).collect();
+        let keys: Vec<String> = bad.validate().into_iter().map(|i| i.path).collect();
         assert_eq!(keys, ["exposure_us", "gain_db", "roi.width", "roi.height"]);
         assert!(CameraConfig::default().validate().is_empty());
     }

@@ -125,36 +125,9 @@ impl HalError {
 }
 
 /// One problem found by a config's `validate()`: the key path (relative to the struct that
-/// was validated, e.g. `timeout_rate`) and what is wrong with its value.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct ConfigIssue {
-    /// Dotted key path, relative to the validated struct.
-    pub key: String,
-    /// What was expected and what was found.
-    pub message: String,
-}
-
-impl ConfigIssue {
-    /// A new issue for `key`.
-    pub fn new(key: impl Into<String>, message: impl Into<String>) -> Self {
-        ConfigIssue { key: key.into(), message: message.into() }
-    }
-
-    /// The same issue with its key placed under `prefix` (`"cameras.faults"` turns
-    /// `timeout_rate` into `cameras.faults.timeout_rate`); an empty prefix changes nothing.
-    pub fn under(mut self, prefix: &str) -> Self {
-        if !prefix.is_empty() {
-            self.key = format!("{prefix}.{}", self.key);
-        }
-        self
-    }
-}
-
-impl fmt::Display for ConfigIssue {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "{}: {}", self.key, self.message)
-    }
-}
+/// was validated, e.g. `timeout_rate`) and what is wrong with its value. The workspace's one
+/// config-issue type, from `wheat3dgs-core`.
+pub use wheat3dgs_core::ConfigIssue;
 
 #[cfg(test)]
 mod tests {
@@ -193,9 +166,9 @@ mod tests {
     #[test]
     fn issue_prefixing_builds_key_paths() {
         let i = ConfigIssue::new("timeout_rate", "must be in [0, 1], found 2");
-        assert_eq!(i.clone().under("").key, "timeout_rate");
+        assert_eq!(i.clone().under("").path, "timeout_rate");
         let p = i.under("cameras.faults");
-        assert_eq!(p.key, "cameras.faults.timeout_rate");
+        assert_eq!(p.path, "cameras.faults.timeout_rate");
         assert_eq!(p.to_string(), "cameras.faults.timeout_rate: must be in [0, 1], found 2");
         let e = HalError::from_issues("mock camera c01", &[p]);
         assert_eq!(e.kind(), ErrorKind::InvalidConfig);

@@ -220,7 +220,7 @@ mod tests {
             ..Default::default()
         };
         let issues = f.validate();
-        let keys: Vec<&str> = issues.iter().map(|i| i.key.as_str()).collect();
+        let keys: Vec<&str> = issues.iter().map(|i| i.path.as_str()).collect();
         assert_eq!(keys, ["timeout_rate", "corrupt_rate", "reconnect_after_ms", "disconnect_repeat"]);
         assert_eq!(issues[0].message, "must be a probability in [0, 1], found 1.5");
         for edge in [0.0, 1.0] {
@@ -247,7 +247,7 @@ mod tests {
             slow_factor: 0.5,
             ..Default::default()
         };
-        let keys: Vec<String> = bad.validate().into_iter().map(|i| i.key).collect();
+        let keys: Vec<String> = bad.validate().into_iter().map(|i| i.path).collect();
         assert_eq!(
             keys,
             [

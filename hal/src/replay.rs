@@ -29,15 +29,7 @@ pub struct ReplayView {
     pub position: Option<u32>,
 }
 
-/// Parses a dataset view name `p<position>_c<camera>` (digits only) into `(position, camera)`.
-pub fn parse_view_name(name: &str) -> Option<(u32, u32)> {
-    let (p, c) = name.strip_prefix('p')?.split_once("_c")?;
-    let digits = |s: &str| !s.is_empty() && s.bytes().all(|b| b.is_ascii_digit());
-    if !(digits(p) && digits(c)) {
-        return None;
-    }
-    Some((p.parse().ok()?, c.parse().ok()?))
-}
+pub use wheat3dgs_core::geometry::parse_view_name;
 
 /// The views of every camera in `<dataset>/images/`, by camera number, each in position
 /// order. Files whose stem is not a view name or that are not `.png` are ignored.

@@ -214,7 +214,7 @@ pub fn validate_motion_bridges(m: &MotionConfig, backend: &str, push: &mut impl 
 
 fn push_issues(prefix: &str, issues: Vec<HalIssue>, push: &mut impl FnMut(String, String)) {
     for i in issues {
-        push(format!("{prefix}.{}", i.key), i.message);
+        push(format!("{prefix}.{}", i.path), i.message);
     }
 }
 

@@ -421,7 +421,7 @@ impl Hardware {
 /// The views (cameras with their world poses) of a captured position: each camera's rig pose
 /// composed with the measured rig position.
 pub fn views_of(cfg: &Config, record: &PositionRecord) -> Vec<View> {
-    let rig_pose = crate::sim::rig::world_to_rig(record.arrival_m.into());
+    let rig_pose = crate::geometry::world_to_rig(record.arrival_m.into());
     record
         .frames
         .iter()

@@ -17,8 +17,11 @@ use crate::store::heads::{read_heads_csv, HeadRecord};
 /// The demo's config (cameras of the simulated rig at the `small` resolution).
 pub const DEMO_CONFIG: &str = include_str!("../../config/demo.toml");
 
+/// Where the demo's lines go (the CLI prints them; the library never prints).
+pub type LineSink = std::sync::Arc<dyn Fn(&str) + Send + Sync>;
+
 /// Options of the demo.
-#[derive(Clone, Debug, Default)]
+#[derive(Clone)]
 pub struct DemoOptions {
     /// Broker URL; `None`: the embedded broker.
     pub mqtt_url: Option<String>,
@@ -26,6 +29,9 @@ pub struct DemoOptions {
     pub out: Option<PathBuf>,
     /// Training steps (default: [`DEMO_STEPS`]).
     pub steps: Option<u32>,
+    /// Receives every line of the demo's output: each MQTT message as a subscriber sees it,
+    /// then the traits table and the stage timings.
+    pub say: LineSink,
 }
 
 /// Training steps of the demo unless `--steps` says otherwise: long enough to show a trained
@@ -139,6 +145,7 @@ pub fn traits_table(summary: &PlotSummary, truth: &[HeadRecord]) -> String {
 async fn subscribe(
     url: &str,
     topics: &Topics,
+    say: LineSink,
 ) -> Result<(AsyncClient, tokio::sync::mpsc::UnboundedReceiver<(String, Vec<u8>)>), DaemonError> {
     let b = crate::publish::BrokerUrl::parse(url)?;
     let mut o = MqttOptions::new(format!("wheatd-demo-viewer-{}", free_port()?), b.host.clone(), b.port);
@@ -154,7 +161,7 @@ async fn subscribe(
             match el.poll().await {
                 Ok(Event::Incoming(Packet::Publish(p))) => {
                     let text = String::from_utf8_lossy(&p.payload);
-                    println!("mqtt {}{} {}", p.topic, if p.retain { " (retained)" } else { "" }, text);
+                    say(&format!("mqtt {}{} {}", p.topic, if p.retain { " (retained)" } else { "" }, text));
                     let _ = tx.send((p.topic.clone(), p.payload.to_vec()));
                 }
                 Ok(_) => {}
@@ -165,7 +172,7 @@ async fn subscribe(
     Ok((client, rx))
 }
 
-/// Runs the demo; prints to stdout.
+/// Runs the demo; its output goes to `opts.say`.
 pub fn demo_blocking(opts: DemoOptions) -> Result<(), DaemonError> {
     let t0 = Instant::now();
     let (root, temporary) = match &opts.out {
@@ -191,17 +198,18 @@ pub fn demo_blocking(opts: DemoOptions) -> Result<(), DaemonError> {
         Some(u) => u.clone(),
         None => start_embedded_broker()?,
     };
-    println!(
+    let say = opts.say.clone();
+    say(&format!(
         "wheatd demo: simulated night of plot {} ({} steps), storage {}, broker {url}",
         cfg.plots[0].id,
         cfg.pipeline.steps,
         root.display()
-    );
+    ));
     let rt =
         tokio::runtime::Builder::new_multi_thread().enable_all().build().map_err(DaemonError::Runtime)?;
     let topics = Topics::from_config(&cfg.mqtt, &cfg.rig.id)?;
     let result = rt.block_on(async {
-        let (_client, mut rx) = subscribe(&url, &topics).await?;
+        let (_client, mut rx) = subscribe(&url, &topics, say.clone()).await?;
         let report = run(
             cfg.clone(),
             Mode::ScanOnce { plot: None },
@@ -239,8 +247,8 @@ pub fn demo_blocking(opts: DemoOptions) -> Result<(), DaemonError> {
     let dataset = root.join("scans").join(&report.scan_id).join(&summary.plot_id);
     let truth =
         read_heads_csv(dataset.join("gt/heads.csv")).map_err(|e| DaemonError::Failed(e.to_string()))?;
-    println!();
-    println!(
+    say("");
+    say(&format!(
         "plot {} scan {}: {} views, {} heads measured ({} in the simulated plot), PSNR {}",
         summary.plot_id,
         summary.scan_id,
@@ -248,19 +256,19 @@ pub fn demo_blocking(opts: DemoOptions) -> Result<(), DaemonError> {
         summary.n_heads,
         truth.len(),
         summary.quality.psnr.map_or("-".into(), |p| format!("{p:.2} dB"))
-    );
-    print!("{}", traits_table(&summary, &truth));
+    ));
+    traits_table(&summary, &truth).lines().for_each(|l| say(l));
     for (stage, s) in &report.timings {
-        println!("  {stage:<28} {s:>8.1} s");
+        say(&format!("  {stage:<28} {s:>8.1} s"));
     }
-    println!(
+    say(&format!(
         "demo finished in {:.1} s (results in {})",
         t0.elapsed().as_secs_f64(),
         root.join("results").display()
-    );
+    ));
     if temporary {
         let _ = std::fs::remove_dir_all(&root);
-        println!("(temporary folder removed; pass --out DIR to keep it)");
+        say("(temporary folder removed; pass --out DIR to keep it)");
     }
     Ok(())
 }

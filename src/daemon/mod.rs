@@ -21,12 +21,8 @@
 //! outbox (same `msg_id` every time) before they are marked published.
 //!
 //! Interface with the pipeline: processing goes through the [`process::Processor`] trait.
-//! NOTE for the lead: `crate::pipeline::process` (the `pipe` helper's item 5) did not exist
-//! while this was written, so [`process::PipelineProcessor`] chains the stages directly
-//! (detect → train → segment → traits → summary.json). Once the pipeline lands, make
-//! `StagesProcessor::process` call `pipeline::process(&job.dataset, &job.result, &opts)` with
-//! `ProcessOptions::from_config(cfg)` + scan_id / captured_at / cameras_missing / warnings
-//! from the [`process::ProcessJob`], and map `ProcessOutcome` to [`process::ProcessDone`].
+//! [`process::PipelineProcessor`] runs `wheat3dgs_pipeline::process` with the options of
+//! `[pipeline]` plus the scan's id, capture time, missing cameras and warnings.
 
 pub mod capture;
 pub mod demo;
@@ -884,31 +880,41 @@ pub fn cli_run(config: &Path, mqtt_url: Option<String>) -> Result<(), DaemonErro
     run_blocking(config, Mode::Run, mqtt_url, Arc::new(process::PipelineProcessor)).map(|_| ())
 }
 
-/// `wheatd scan`: one scan now; prints one line per plot; an error when a plot failed.
-pub fn cli_scan(config: &Path, plot: Option<String>, mqtt_url: Option<String>) -> Result<(), DaemonError> {
-    let report =
-        run_blocking(config, Mode::ScanOnce { plot }, mqtt_url, Arc::new(process::PipelineProcessor))?
-            .ok_or_else(|| DaemonError::Failed("the scan gave no report".into()))?;
-    let mut failed = Vec::new();
-    for (plot, status, summary) in &report.plots {
-        match summary {
-            Some(s) => println!(
-                "scan {} plot {plot}: {} ({} views, {} heads, msg_id {})",
-                report.scan_id,
-                status.as_str(),
-                s.n_views,
-                s.n_heads,
-                s.msg_id
-            ),
-            None => println!("scan {} plot {plot}: {}", report.scan_id, status.as_str()),
-        }
-        if !matches!(status, ScanStatus::Published | ScanStatus::Processed) {
-            failed.push(plot.clone());
-        }
+/// `wheatd scan`: one scan now; its report.
+pub fn cli_scan(
+    config: &Path,
+    plot: Option<String>,
+    mqtt_url: Option<String>,
+) -> Result<ScanReport, DaemonError> {
+    run_blocking(config, Mode::ScanOnce { plot }, mqtt_url, Arc::new(process::PipelineProcessor))?
+        .ok_or_else(|| DaemonError::Failed("the scan gave no report".into()))
+}
+
+impl ScanReport {
+    /// One line per plot: its status, and views, heads and `msg_id` of its summary.
+    pub fn lines(&self) -> Vec<String> {
+        self.plots
+            .iter()
+            .map(|(plot, status, summary)| match summary {
+                Some(s) => format!(
+                    "scan {} plot {plot}: {} ({} views, {} heads, msg_id {})",
+                    self.scan_id,
+                    status.as_str(),
+                    s.n_views,
+                    s.n_heads,
+                    s.msg_id
+                ),
+                None => format!("scan {} plot {plot}: {}", self.scan_id, status.as_str()),
+            })
+            .collect()
     }
-    if failed.is_empty() {
-        Ok(())
-    } else {
-        Err(DaemonError::Failed(format!("scan {}: plots {failed:?} did not complete", report.scan_id)))
+
+    /// The plots that were neither published nor processed.
+    pub fn failed_plots(&self) -> Vec<String> {
+        self.plots
+            .iter()
+            .filter(|(_, status, _)| !matches!(status, ScanStatus::Published | ScanStatus::Processed))
+            .map(|(plot, _, _)| plot.clone())
+            .collect()
     }
 }

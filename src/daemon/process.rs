@@ -15,7 +15,7 @@ use tracing::Instrument;
 
 use super::state::{PlotScan, ScanStatus};
 use super::{Ctx, DaemonError};
-use crate::publish::{Phase, PlotSummary, ScanOutcome, Severity};
+use crate::publish::{Phase, PlotSummary, PublishError, ScanOutcome, Severity};
 
 /// One dataset to process.
 #[derive(Clone, Debug)]
@@ -51,8 +51,7 @@ fn parse_time(s: Option<&str>) -> OffsetDateTime {
 
 /// A summary the pipeline already wrote for this very scan and plot.
 fn finished_summary(scan: &PlotScan) -> Option<PlotSummary> {
-    let bytes = std::fs::read(scan.result.join("summary.json")).ok()?;
-    let s = PlotSummary::from_json(&bytes).ok()?;
+    let s = PlotSummary::read(scan.result.join("summary.json")).ok()?;
     (s.scan_id == scan.scan_id && s.plot_id == scan.plot_id).then_some(s)
 }
 
@@ -70,7 +69,9 @@ async fn process_inner(
     plot_id: String,
 ) -> Result<(), DaemonError> {
     let summary = match (&scan.status, &scan.summary) {
-        (ScanStatus::Processed, Some(json)) => PlotSummary::from_json(json.as_bytes())?,
+        (ScanStatus::Processed, Some(json)) => {
+            PlotSummary::from_json(json.as_bytes()).map_err(PublishError::from)?
+        }
         _ => {
             let _permit = ctx
                 .sem
@@ -159,7 +160,9 @@ pub struct PipelineProcessor;
 
 impl Processor for PipelineProcessor {
     fn process(&self, cfg: &crate::config::Config, job: &ProcessJob) -> Result<ProcessDone, String> {
-        let mut opts = crate::pipeline::ProcessOptions::from_config(cfg).map_err(|e| e.to_string())?;
+        let mut opts = crate::pipeline::ProcessOptions::from_pipeline_config(&cfg.pipeline)
+            .map_err(|e| e.to_string())?;
+        opts.rig_id = cfg.rig.id.clone();
         opts.rig_id = job.rig_id.clone();
         opts.scan_id = Some(job.scan_id.clone());
         opts.captured_at = Some(job.captured_at);

@@ -20,7 +20,7 @@ use croner::Cron;
 use jiff::tz::TimeZone;
 use jiff::{SignedDuration, Timestamp};
 
-use crate::config::{parse_hh_mm, ScheduleConfig};
+use crate::config::ScheduleConfig;
 
 /// A start is "on time" (not a catch-up) when the daemon notices it within this much.
 pub const ON_TIME_GRACE: Duration = Duration::from_secs(120);
@@ -51,6 +51,74 @@ pub struct Schedule {
     catch_up: bool,
 }
 
+/// Every problem of `[schedule]`, each with its key (cron, time zone and window end are
+/// checked independently, so a file with three mistakes gets three lines).
+pub fn validate(cfg: &ScheduleConfig) -> Vec<ScheduleError> {
+    parse(cfg).1
+}
+
+/// `HH:MM` → minutes after midnight.
+pub fn parse_hh_mm(s: &str) -> Option<u32> {
+    let (h, m) = s.split_once(':')?;
+    if h.len() != 2 || m.len() != 2 {
+        return None;
+    }
+    let (h, m): (u32, u32) = (h.parse().ok()?, m.parse().ok()?);
+    (h < 24 && m < 60).then_some(h * 60 + m)
+}
+
+fn parse(cfg: &ScheduleConfig) -> (Option<Schedule>, Vec<ScheduleError>) {
+    let mut issues = Vec::new();
+    let fields = cfg.cron.split_whitespace().count();
+    let cron = if fields != 5 {
+        issues.push(ScheduleError {
+            key: "schedule.cron",
+            message: format!(
+                "expected 5 fields (minute hour day month weekday), found {fields} in {:?}",
+                cfg.cron
+            ),
+        });
+        None
+    } else {
+        Cron::from_str(&cfg.cron)
+            .map_err(|e| {
+                issues.push(ScheduleError {
+                    key: "schedule.cron",
+                    message: format!("{:?} is not a cron pattern: {e}", cfg.cron),
+                })
+            })
+            .ok()
+    };
+    let tz = TimeZone::get(&cfg.timezone)
+        .map_err(|e| {
+            issues.push(ScheduleError {
+                key: "schedule.timezone",
+                message: format!(
+                    "unknown time zone {:?} (expected an IANA zone like \"Europe/Zurich\" or \"UTC\"): {e}",
+                    cfg.timezone
+                ),
+            })
+        })
+        .ok();
+    let window_end_min = parse_hh_mm(&cfg.window_end);
+    if window_end_min.is_none() {
+        issues.push(ScheduleError {
+            key: "schedule.window_end",
+            message: format!("expected HH:MM, found {:?}", cfg.window_end),
+        });
+    }
+    let (Some(cron), Some(tz), Some(window_end_min)) = (cron, tz, window_end_min) else {
+        return (None, issues);
+    };
+    let s = Schedule { cron, tz, window_end_min, catch_up: cfg.catch_up };
+    // A pattern such as `0 0 31 2 *` parses but never occurs.
+    let probe = Timestamp::from_second(1_767_225_600).unwrap_or(Timestamp::UNIX_EPOCH); // 2026-01-01
+    if s.next_after(probe).is_none() {
+        issues.push(ScheduleError { key: "schedule.cron", message: format!("{:?} never occurs", cfg.cron) });
+    }
+    (Some(s), issues)
+}
+
 /// What to do at a given instant.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum Decision {
@@ -62,42 +130,14 @@ pub enum Decision {
 
 impl Schedule {
     /// Parses and checks the section: the cron pattern (five fields), the zone name (from the
-    /// system's or jiff's bundled tz database), the window end.
+    /// system's or jiff's bundled tz database), the window end. The first problem of
+    /// [`validate`] is the error.
     pub fn from_config(cfg: &ScheduleConfig) -> Result<Schedule, ScheduleError> {
-        let fields = cfg.cron.split_whitespace().count();
-        if fields != 5 {
-            return Err(ScheduleError {
-                key: "schedule.cron",
-                message: format!("expected 5 fields (minute hour day month weekday), found {fields}"),
-            });
+        let (schedule, mut issues) = parse(cfg);
+        match schedule {
+            Some(s) if issues.is_empty() => Ok(s),
+            _ => Err(issues.remove(0)),
         }
-        let cron = Cron::from_str(&cfg.cron).map_err(|e| ScheduleError {
-            key: "schedule.cron",
-            message: format!("{:?} is not a cron pattern: {e}", cfg.cron),
-        })?;
-        let tz = TimeZone::get(&cfg.timezone).map_err(|e| ScheduleError {
-            key: "schedule.timezone",
-            message: format!("unknown time zone {:?}: {e}", cfg.timezone),
-        })?;
-        let window_end_min = parse_hh_mm(&cfg.window_end).ok_or_else(|| ScheduleError {
-            key: "schedule.window_end",
-            message: format!("expected HH:MM, found {:?}", cfg.window_end),
-        })?;
-        let s = Schedule { cron, tz, window_end_min, catch_up: cfg.catch_up };
-        // A pattern such as `0 0 31 2 *` parses but never occurs.
-        let probe = Timestamp::from_second(1_767_225_600).unwrap_or(Timestamp::UNIX_EPOCH); // 2026-01-01
-        if s.next_after(probe).is_none() {
-            return Err(ScheduleError {
-                key: "schedule.cron",
-                message: format!("{:?} never occurs", cfg.cron),
-            });
-        }
-        Ok(s)
-    }
-
-    /// The time zone the schedule is read in.
-    pub fn time_zone(&self) -> &TimeZone {
-        &self.tz
     }
 
     /// The first start strictly after `t`.
@@ -376,5 +416,44 @@ mod tests {
             }
         );
         assert_eq!(clock.now(), ts("2026-06-13T00:30:00Z"), "no waiting before a catch-up");
+    }
+
+    #[test]
+    fn bad_cron_patterns_are_refused_by_the_scheduler() {
+        let cfg = |cron: &str| ScheduleConfig {
+            cron: cron.into(),
+            timezone: "UTC".into(),
+            window_end: "05:00".into(),
+            catch_up: true,
+        };
+        for ok in ["0 22 * * *", "*/15 20-23,0-4 * * 1-5", "30 1 1 1 0"] {
+            assert_eq!(validate(&cfg(ok)), vec![], "{ok}");
+        }
+        for bad in
+            ["0 22 * *", "60 22 * * *", "0 25 * * *", "0 22 * * 8", "*/0 * * * *", "a * * * *", "5-2 * * * *"]
+        {
+            let issues = validate(&cfg(bad));
+            assert_eq!(issues.len(), 1, "{bad}: {issues:?}");
+            assert_eq!(issues[0].key, "schedule.cron", "{bad}");
+        }
+    }
+
+    #[test]
+    fn hh_mm() {
+        assert_eq!(parse_hh_mm("05:30"), Some(330));
+        assert_eq!(parse_hh_mm("24:00"), None);
+        assert_eq!(parse_hh_mm("5:30"), None);
+    }
+
+    #[test]
+    fn every_schedule_key_is_reported_at_once() {
+        let cfg = ScheduleConfig {
+            cron: "0 22 * *".into(),
+            timezone: "Mars/Olympus".into(),
+            window_end: "5 am".into(),
+            catch_up: true,
+        };
+        let keys: Vec<&str> = validate(&cfg).iter().map(|i| i.key).collect();
+        assert_eq!(keys, ["schedule.cron", "schedule.timezone", "schedule.window_end"]);
     }
 }

@@ -146,7 +146,7 @@ impl StateDb {
     /// Opens (creating if needed) the database at `path`.
     pub fn open(path: impl AsRef<Path>) -> Result<StateDb, DaemonError> {
         let path = path.as_ref().to_path_buf();
-        let conn = crate::store::sqlite::open_versioned(
+        let conn = crate::sqlite::open_versioned(
             &path,
             CREATE,
             SCHEMA_VERSION,

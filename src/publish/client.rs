@@ -173,7 +173,6 @@ pub struct Link {
 enum Request {
     Summary(Box<PlotSummary>, oneshot::Sender<Result<()>>),
     Event(EventPayload),
-    Rescan,
     Shutdown(oneshot::Sender<Result<()>>),
 }
 
@@ -280,15 +279,6 @@ impl Publisher {
     /// publisher).
     pub fn set_stats(&self, stats: StatsPayload) -> Result<()> {
         self.stats.send(Some(stats)).map_err(|_| PublishError::Stopped)
-    }
-
-    /// Re-reads the outbox now (rows enqueued by another process through [`Outbox`]; without
-    /// this the task notices them on the next connect or `stats` tick).
-    pub fn flush_outbox(&self) -> Result<()> {
-        self.requests.try_send(Request::Rescan).or_else(|e| match e {
-            mpsc::error::TrySendError::Full(_) => Ok(()),
-            mpsc::error::TrySendError::Closed(_) => Err(PublishError::Stopped),
-        })
     }
 
     /// The connection status, updated by the task.
@@ -506,10 +496,6 @@ impl Worker {
                 self.send_rows();
             }
             Request::Event(event) => self.send_event(&event),
-            Request::Rescan => {
-                self.refresh_outbox_len();
-                self.send_rows();
-            }
             Request::Shutdown(reply) => {
                 let deadline = Instant::now() + self.opts.shutdown_timeout;
                 self.shutdown = Some(ShutdownState { reply, deadline });

@@ -16,6 +16,9 @@ pub enum PublishError {
     /// An id or prefix that becomes part of a topic is not allowed there.
     #[error("invalid {what} {value:?}: {reason}")]
     BadName { what: &'static str, value: String, reason: String },
+    /// The plot summary cannot be made, parsed or written.
+    #[error(transparent)]
+    Summary(#[from] wheat3dgs_pipeline::summary::SummaryError),
     /// A client option is out of range.
     #[error("invalid MQTT option {key}: {reason}")]
     BadOption { key: &'static str, reason: String },
@@ -37,6 +40,12 @@ pub enum PublishError {
     /// The broker did not acknowledge a message in time.
     #[error("broker did not acknowledge {what} within {timeout:?}")]
     NotAcknowledged { what: &'static str, timeout: Duration },
+}
+
+impl From<wheat3dgs_core::ids::IdError> for PublishError {
+    fn from(e: wheat3dgs_core::ids::IdError) -> Self {
+        Self::BadName { what: e.what, value: e.value, reason: e.reason }
+    }
 }
 
 /// Result with [`PublishError`].

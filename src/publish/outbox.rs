@@ -84,14 +84,9 @@ impl Outbox {
     /// Opens (creating it and its folder if needed) the outbox at `path`.
     pub fn open(path: impl AsRef<Path>) -> Result<Outbox> {
         let path = path.as_ref().to_path_buf();
-        let conn = crate::store::sqlite::open_versioned(
-            &path,
-            CREATE,
-            SCHEMA_VERSION,
-            "outbox",
-            "an outbox database",
-        )
-        .map_err(|msg| PublishError::outbox(&path, msg))?;
+        let conn =
+            crate::sqlite::open_versioned(&path, CREATE, SCHEMA_VERSION, "outbox", "an outbox database")
+                .map_err(|msg| PublishError::outbox(&path, msg))?;
         Ok(Outbox { conn, path })
     }
 

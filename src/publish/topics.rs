@@ -18,25 +18,11 @@ use super::error::{PublishError, Result};
 /// The placeholder in the configured prefix that is replaced by the rig id.
 pub const RIG_ID_PLACEHOLDER: &str = "<rig_id>";
 
-/// Longest id accepted in a topic or `msg_id` (rig, plot, scan), in bytes.
-pub const MAX_ID_LEN: usize = 128;
+pub use wheat3dgs_core::ids::MAX_ID_LEN;
 
-/// Checks an id that becomes one topic level (rig id, plot id) or part of a `msg_id` (scan
-/// id): 1 to [`MAX_ID_LEN`] ASCII letters, digits, `-`, `_` or `.`. This is a superset of the
-/// ids `check-config` accepts, and it excludes the characters MQTT gives a meaning to (`/`,
-/// `+`, `#`, NUL).
+/// [`wheat3dgs_core::ids::check_id`] with this module's error type.
 pub fn check_id(what: &'static str, value: &str) -> Result<()> {
-    let bad = |reason: &str| PublishError::BadName { what, value: value.to_string(), reason: reason.into() };
-    if value.is_empty() {
-        return Err(bad("must not be empty"));
-    }
-    if value.len() > MAX_ID_LEN {
-        return Err(bad(&format!("longer than {MAX_ID_LEN} bytes")));
-    }
-    if let Some(c) = value.chars().find(|c| !(c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))) {
-        return Err(bad(&format!("only letters, digits, '-', '_' and '.' are allowed, found {c:?}")));
-    }
-    Ok(())
+    Ok(wheat3dgs_core::ids::check_id(what, value)?)
 }
 
 /// The retained values of the `status` topic.

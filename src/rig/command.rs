@@ -269,7 +269,7 @@ mod tests {
              travel_min_m = [0.0, 0.0, 0.0]\ntravel_max_m = [1.0, 1.0, 1.0]\nhome_m = [0.0, 0.0, 0.5]",
         )
         .expect("parses");
-        let keys: Vec<String> = s.validate().into_iter().map(|i| i.key).collect();
+        let keys: Vec<String> = s.validate().into_iter().map(|i| i.path).collect();
         assert_eq!(keys, ["program", "query_timeout_s"]);
     }
 }

@@ -144,7 +144,7 @@ mod tests {
     fn limits_validate_each_key() {
         assert!(limits().validate().is_empty());
         let bad = TravelLimits { travel_min_m: [0.0, 0.0, 4.0], home_m: [9.0, 0.0, f64::NAN], ..limits() };
-        let keys: Vec<String> = bad.validate().into_iter().map(|i| i.key).collect();
+        let keys: Vec<String> = bad.validate().into_iter().map(|i| i.path).collect();
         assert_eq!(keys, ["home_m", "travel_max_m", "home_m"]);
     }
 

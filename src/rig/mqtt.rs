@@ -391,7 +391,7 @@ mod tests {
             connect_timeout_s: 0.0,
             ..s
         };
-        let keys: Vec<String> = bad.validate().into_iter().map(|i| i.key).collect();
+        let keys: Vec<String> = bad.validate().into_iter().map(|i| i.path).collect();
         assert_eq!(
             keys,
             ["url", "goal_topic", "arrival_topic", "stop_topic", "arrival_topic", "connect_timeout_s"]

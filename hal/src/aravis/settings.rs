@@ -118,7 +118,7 @@ mod tests {
             trigger: TriggerMode::Software,
         };
         let issues = bad.validate();
-        let keys: Vec<&str> = issues.iter().map(|i| i.key.as_str()).collect();
+        let keys: Vec<&str> = issues.iter().map(|i| i.path.as_str()).collect();
         assert_eq!(keys, ["device_id", "sensor_format", "packet_size", "packet_delay_ns", "buffers"]);
         assert!(issues[1].message.contains("\"YUV\""), "{}", issues[1]);
         assert!(issues[2].message.contains("found 100"), "{}", issues[2]);

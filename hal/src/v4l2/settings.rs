@@ -156,7 +156,7 @@ mod tests {
         for (s, key, text) in cases {
             let issues = s.validate();
             assert_eq!(issues.len(), 1, "{issues:?}");
-            assert_eq!(issues[0].key, key);
+            assert_eq!(issues[0].path, key);
             assert!(issues[0].message.contains(text), "{:?} lacks {text:?}", issues[0].message);
         }
     }

@@ -1,0 +1,255 @@
+//! What `wheatd process` needs beyond [`super::process`]: turning its flags (and an optional
+//! config file's `[pipeline]` table) into [`ProcessOptions`], and the lines it prints.
+
+use std::path::{Path, PathBuf};
+
+use time::OffsetDateTime;
+
+use super::{PipelineError, ProcessOptions, ProcessOutcome, StageStatus};
+use crate::config::PipelineConfig;
+
+/// The flags of `wheatd process` (all optional; flags override the config file). The binary
+/// flattens them into its `process` subcommand, so the help texts below are the CLI's.
+#[derive(Clone, Debug, Default, clap::Args)]
+pub struct ProcessArgs {
+    /// TOML file whose [pipeline] table (and rig.id) gives the settings; flags override it.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Training steps (default: the config's pipeline.steps, else 2000).
+    #[arg(long)]
+    pub steps: Option<u64>,
+    /// Training backend: cpu or vulkan (default: the config's, else cpu).
+    #[arg(long)]
+    pub backend: Option<String>,
+    /// Hard cap on the number of Gaussians.
+    #[arg(long)]
+    pub max_gaussians: Option<usize>,
+    /// Seed of every stage (default: the config's pipeline.seed, else 0).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// 2D detector: classical or yolov5-onnx (models from the config's [pipeline.perceive]).
+    #[arg(long)]
+    pub detector: Option<String>,
+    /// Keep the dataset's masks when every training view has some.
+    #[arg(long)]
+    pub reuse_masks: bool,
+    /// Segment from the simulator's gt/masks (isolates the detector; simulated datasets only).
+    #[arg(long)]
+    pub gt_masks: bool,
+    /// Redo every stage.
+    #[arg(long)]
+    pub force: bool,
+    /// Rig id of the summary's msg_id (default: the config's rig.id, else "local").
+    #[arg(long)]
+    pub rig_id: Option<String>,
+    /// Scan id (default: the dataset folder's name).
+    #[arg(long)]
+    pub scan_id: Option<String>,
+    /// Capture time, RFC 3339 (default: the newest image's modification time).
+    #[arg(long)]
+    pub captured_at: Option<String>,
+}
+
+fn opt_err(msg: String) -> PipelineError {
+    PipelineError::Options(msg)
+}
+
+/// Reads the `[pipeline]` table (and `rig.id`) of a TOML file; errors name the file and key path.
+pub fn read_pipeline_table(path: &Path) -> Result<(PipelineConfig, Option<String>), PipelineError> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| opt_err(format!("{}: cannot read: {e}", path.display())))?;
+    let table: toml::Table = text
+        .parse()
+        .map_err(|e: toml::de::Error| opt_err(format!("{}: {}", path.display(), one_line(&e))))?;
+    let rig_id = table.get("rig").and_then(|r| r.get("id")).and_then(|v| v.as_str()).map(str::to_string);
+    let Some(p) = table.get("pipeline") else {
+        return Err(opt_err(format!("{}: expected a [pipeline] table, found none", path.display())));
+    };
+    let p: PipelineConfig = serde_path_to_error::deserialize(p.clone()).map_err(|e| {
+        let key = e.path().to_string();
+        opt_err(format!("{}: pipeline.{key}: {}", path.display(), one_line(e.inner())))
+    })?;
+    Ok((p, rig_id))
+}
+
+fn one_line(e: &impl std::fmt::Display) -> String {
+    e.to_string().lines().map(str::trim).filter(|l| !l.is_empty()).collect::<Vec<_>>().join("; ")
+}
+
+/// The options the flags ask for. Errors are usage errors (exit code 2).
+pub fn options_from_args(a: &ProcessArgs) -> Result<ProcessOptions, PipelineError> {
+    let mut o = match &a.config {
+        Some(path) => {
+            let (p, rig_id) = read_pipeline_table(path)?;
+            let mut o = ProcessOptions::from_pipeline_config(&p)
+                .map_err(|e| opt_err(format!("{}: {e}", path.display())))?;
+            if let Some(r) = rig_id {
+                o.rig_id = r;
+            }
+            o
+        }
+        // Without a config: the CPU reference trainer, 2000 steps.
+        None => ProcessOptions::new(2000, 0),
+    };
+    if let Some(s) = a.seed {
+        o.seed = s;
+        o.train.seed = s;
+        o.segment.associate.seed = s;
+    }
+    if let Some(steps) = a.steps {
+        if steps == 0 {
+            return Err(opt_err("--steps must be at least 1".into()));
+        }
+        let keep = o.train.clone();
+        o.train = wheat3dgs_splat::train::TrainConfig {
+            seed: keep.seed,
+            max_gaussians: keep.max_gaussians,
+            ..wheat3dgs_splat::train::TrainConfig::for_steps(steps)
+        };
+    }
+    if let Some(b) = &a.backend {
+        o.backend =
+            b.parse().map_err(|e: wheat3dgs_splat::train::TrainError| opt_err(format!("--backend: {e}")))?;
+    }
+    if let Some(m) = a.max_gaussians {
+        if m == 0 {
+            return Err(opt_err("--max-gaussians must be at least 1".into()));
+        }
+        o.train.max_gaussians = Some(m);
+    }
+    if let Some(d) = &a.detector {
+        o.perceive.detector = d.parse().map_err(|e: String| opt_err(format!("--detector: {e}")))?;
+    }
+    o.reuse_masks |= a.reuse_masks;
+    if a.gt_masks {
+        o.segment.masks = wheat3dgs_segment3d::MaskSource::GroundTruth;
+    }
+    o.force = a.force;
+    if let Some(r) = &a.rig_id {
+        o.rig_id = r.clone();
+    }
+    if let Some(s) = &a.scan_id {
+        wheat3dgs_core::ids::check_id("--scan-id", s).map_err(|e| opt_err(e.to_string()))?;
+        o.scan_id = Some(s.clone());
+    }
+    wheat3dgs_core::ids::check_id("rig id", &o.rig_id).map_err(|e| opt_err(e.to_string()))?;
+    if let Some(t) = &a.captured_at {
+        let t = OffsetDateTime::parse(t, &time::format_description::well_known::Rfc3339).map_err(|e| {
+            opt_err(format!("--captured-at: expected RFC 3339 (2026-06-01T22:00:00Z), found {t:?}: {e}"))
+        })?;
+        o.captured_at = Some(t);
+    }
+    Ok(o)
+}
+
+/// The lines `wheatd process` prints for an outcome.
+pub fn outcome_lines(o: &ProcessOutcome) -> Vec<String> {
+    let mut v = Vec::new();
+    for s in &o.stages {
+        v.push(match s.status {
+            StageStatus::Ran => format!("  {:<9} {:>8.2} s", s.stage.name(), s.seconds),
+            StageStatus::Reused => {
+                format!("  {:<9}   (kept: outputs current, {:.2} s when made)", s.stage.name(), s.seconds)
+            }
+        });
+    }
+    let s = &o.summary;
+    let f = |x: Option<f64>, d: usize| x.map_or_else(|| "n/a".to_string(), |x| format!("{x:.d$}"));
+    v.push(format!(
+        "{}: plot {}, {} heads measured in {} rows; held-out PSNR {} dB, SSIM {}; total {:.1} s",
+        o.result_dir.display(),
+        s.plot_id,
+        s.n_heads,
+        s.rows.len(),
+        f(s.quality.psnr, 2),
+        f(s.quality.ssim, 3),
+        o.metrics.total_s
+    ));
+    if let Some(a) = &o.metrics.accuracy {
+        v.push(format!(
+            "against ground truth: {} heads estimated, {} in gt ({} visible), {} matched within {} cm",
+            a.heads,
+            a.gt_heads,
+            a.gt_heads_seen.map_or_else(|| "?".into(), |n| n.to_string()),
+            a.traits.pairs.len(),
+            super::metrics::MATCH_TOLERANCE_M * 100.0
+        ));
+        for t in &a.traits.traits {
+            let m = &t.all.per_instance;
+            v.push(format!(
+                "  {:<11} n={:<4} rho={:<6} MAPE={}%  (per row: rho={}, MAPE={}%)",
+                t.trait_.column(),
+                m.n,
+                f(m.rho, 3),
+                f(m.mape, 1),
+                f(t.all.per_row.rho, 3),
+                f(t.all.per_row.mape, 1)
+            ));
+        }
+        if let Some(m) = &a.masks {
+            v.push(format!(
+                "  held-out masks: pixel IoU {:.3}, instance precision {:.3} recall {:.3}",
+                m.pixel.iou, m.instances.precision, m.instances.recall
+            ));
+        }
+    }
+    for w in &s.warnings {
+        v.push(format!("warning: {w}"));
+    }
+    v.push(format!("report: {}", o.result_dir.join("report.html").display()));
+    v
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bad_flags_are_one_line_errors_naming_the_flag() {
+        let cases: [(ProcessArgs, &str); 5] = [
+            (ProcessArgs { steps: Some(0), ..Default::default() }, "--steps"),
+            (ProcessArgs { backend: Some("metal".into()), ..Default::default() }, "--backend"),
+            (ProcessArgs { detector: Some("yolo9".into()), ..Default::default() }, "--detector"),
+            (ProcessArgs { captured_at: Some("yesterday".into()), ..Default::default() }, "--captured-at"),
+            (ProcessArgs { scan_id: Some("a/b".into()), ..Default::default() }, "--scan-id"),
+        ];
+        for (a, want) in cases {
+            let e = options_from_args(&a).unwrap_err().to_string();
+            assert!(e.contains(want) && !e.contains('\n'), "{e}");
+        }
+    }
+
+    #[test]
+    fn config_pipeline_table_is_read_with_key_paths() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("c.toml");
+        std::fs::write(&p, "[rig]\nid = \"rig-7\"\n[pipeline]\nsplat_backend = \"cpu\"\nsteps = 300\nmax_gaussians = 9000\nseed = 4\n")
+            .unwrap();
+        let o = options_from_args(&ProcessArgs { config: Some(p.clone()), ..Default::default() }).unwrap();
+        assert_eq!((o.train.steps, o.train.max_gaussians, o.seed, o.train.seed), (300, Some(9000), 4, 4));
+        assert_eq!(o.rig_id, "rig-7");
+        assert_eq!(o.backend.name(), "cpu");
+        let o = options_from_args(&ProcessArgs {
+            config: Some(p.clone()),
+            steps: Some(50),
+            ..Default::default()
+        })
+        .unwrap();
+        assert_eq!((o.train.steps, o.train.max_gaussians), (50, Some(9000)));
+        std::fs::write(&p, "[pipeline]\nsteps = \"many\"\n").unwrap();
+        let e =
+            options_from_args(&ProcessArgs { config: Some(p.clone()), ..Default::default() }).unwrap_err();
+        assert!(e.to_string().contains("pipeline.steps"), "{e}");
+        std::fs::write(&p, "[pipeline]\nsteps = 0\n").unwrap();
+        let e =
+            options_from_args(&ProcessArgs { config: Some(p.clone()), ..Default::default() }).unwrap_err();
+        assert!(e.to_string().contains("pipeline.steps: must be > 0"), "{e}");
+        std::fs::write(&p, "[pipeline.traits]\nno_such_key = 1\n").unwrap();
+        let e =
+            options_from_args(&ProcessArgs { config: Some(p.clone()), ..Default::default() }).unwrap_err();
+        assert!(e.to_string().contains("pipeline.traits"), "{e}");
+        std::fs::write(&p, "[rig]\nid = \"x\"\n").unwrap();
+        let e = options_from_args(&ProcessArgs { config: Some(p), ..Default::default() }).unwrap_err();
+        assert!(e.to_string().contains("[pipeline]"), "{e}");
+    }
+}

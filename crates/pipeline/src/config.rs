@@ -1,0 +1,99 @@
+//! `[pipeline]`: the processing stages' section of the daemon config (also read alone by
+//! `wheatd process --config`), owned here with its validation; the app composes it.
+
+use serde::Deserialize;
+use wheat3dgs_core::ConfigIssue;
+
+/// Default of `pipeline.head_weight`: on `small` (500 steps, gt masks for the 3D stage) 4
+/// gave 25 measured heads against 21 unweighted, held-out mask IoU 0.213 against 0.160, at the
+/// same held-out PSNR (23.46 dB).
+pub const DEFAULT_HEAD_WEIGHT: f32 = 4.0;
+
+/// Splat training backend.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SplatBackend {
+    Vulkan,
+    Cpu,
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PipelineConfig {
+    pub splat_backend: SplatBackend,
+    pub steps: u32,
+    /// Hard cap on the number of Gaussians (edge memory budget); 0 = the reference's adaptive rule.
+    pub max_gaussians: u32,
+    pub seed: u64,
+    /// Datasets processed at the same time by the daemon (each is CPU/GPU heavy).
+    pub max_concurrent: u32,
+    /// 2D detection and segmentation (`[pipeline.perceive]`, the `[perceive]` table of
+    /// `wheatd detect --config`): detector, segmenter, model files, thresholds.
+    pub perceive: wheat3dgs_perceive::PerceiveConfig,
+    /// Keep a dataset's existing masks instead of detecting again (datasets that come with
+    /// masks, e.g. the paper's release layout).
+    pub reuse_masks: bool,
+    /// Cleaning and trait extraction (`[pipeline.traits]`, reference defaults).
+    pub traits: wheat3dgs_phenotype::TraitParams,
+    /// A head's point cloud for trait extraction: `centres` (the reference: its Gaussian
+    /// centres), `splats` (points drawn from its Gaussians, for coarse reconstructions) or `auto`
+    /// (centres when the head has at least 4 × `traits.hdbscan_min_cluster_size` Gaussians).
+    pub head_cloud: wheat3dgs_phenotype::HeadCloud,
+    /// Factor of the training loss gradient inside the detected head masks (1 = the
+    /// reference's unweighted loss); see `splat::train::weights`.
+    pub head_weight: f32,
+    /// Backend of the 3D segmentation's contribution accumulation: `cpu` (the reference, the
+    /// default) or `vulkan` (falls back to `cpu` with a warning without a device).
+    pub segment_backend: wheat3dgs_segment3d::SegmentBackend,
+    /// Initial points of a dataset without sparse points (the rig's own scans): `stereo`
+    /// (plane-sweep stereo on the calibrated views) or `random` (the reference: seeded random
+    /// points in the plot bounds).
+    pub init_without_points: wheat3dgs_splat::train::init::NoPointsInit,
+}
+
+impl Default for PipelineConfig {
+    fn default() -> Self {
+        Self {
+            splat_backend: SplatBackend::Vulkan,
+            steps: 7000,
+            max_gaussians: 0,
+            seed: 0,
+            max_concurrent: 1,
+            perceive: wheat3dgs_perceive::PerceiveConfig::default(),
+            reuse_masks: false,
+            traits: wheat3dgs_phenotype::TraitParams::default(),
+            head_cloud: wheat3dgs_phenotype::HeadCloud::default(),
+            head_weight: DEFAULT_HEAD_WEIGHT,
+            segment_backend: wheat3dgs_segment3d::SegmentBackend::Cpu,
+            init_without_points: wheat3dgs_splat::train::init::NoPointsInit::Stereo,
+        }
+    }
+}
+
+impl PipelineConfig {
+    /// Every problem of the table, key paths relative to it (`steps`, `perceive.yolo.iou`,
+    /// `traits.hdbscan_min_cluster_size`); the daemon's config puts them under `pipeline`.
+    pub fn validate(&self) -> Vec<ConfigIssue> {
+        let mut v = Vec::new();
+        if self.steps == 0 {
+            v.push(ConfigIssue::new("steps", "must be > 0"));
+        }
+        if let Err(e) = crate::backend_kind(self.splat_backend) {
+            v.push(ConfigIssue::new("splat_backend", e.to_string()));
+        }
+        if !(self.head_weight.is_finite() && self.head_weight > 0.0) {
+            v.push(ConfigIssue::new(
+                "head_weight",
+                format!("expected a finite factor > 0 (1 = unweighted), found {}", self.head_weight),
+            ));
+        }
+        if self.max_concurrent == 0 {
+            v.push(ConfigIssue::new("max_concurrent", "must be >= 1"));
+        }
+        for (key, message) in self.traits.validate() {
+            v.push(ConfigIssue::new(format!("traits.{key}"), message));
+        }
+        v.extend(self.perceive.validate().into_iter().map(|i| i.under("perceive")));
+        v
+    }
+}

@@ -1,0 +1,31 @@
+//! `wheatd bench-splat`: training-step benchmark of the Vulkan and CPU backends.
+
+use std::process::ExitCode;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Gaussian counts to run, comma-separated.
+    #[arg(long, default_value = "5000,20000", value_delimiter = ',')]
+    pub gaussians: Vec<usize>,
+    /// Image width and height.
+    #[arg(long, default_value_t = 320)]
+    pub width: u32,
+    #[arg(long, default_value_t = 240)]
+    pub height: u32,
+    /// Timed steps per backend and scene (after one warm-up step).
+    #[arg(long, default_value_t = 10)]
+    pub steps: u32,
+    /// Vulkan device: auto, an index or a name substring.
+    #[arg(long, default_value = "auto")]
+    pub device: String,
+    /// Skip the CPU backend.
+    #[arg(long)]
+    pub no_cpu: bool,
+}
+
+pub fn run(a: Args) -> anyhow::Result<ExitCode> {
+    let report =
+        wheat3dgs::splat::bench::run(&a.gaussians, a.width, a.height, a.steps, &a.device, !a.no_cpu)?;
+    print!("{report}");
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,57 @@
+//! `wheatd simulate`: Write a synthetic plot dataset with exact ground truth (same seed, same bytes).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+
+use wheat3dgs::sim::Preset;
+
+use super::usage;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Size preset: tiny, small, plot or full.
+    #[arg(long, default_value = "small")]
+    pub preset: String,
+    /// Output dataset folder (created; existing files are overwritten).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Seed of the plot, the images' noise and every other random draw.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+pub fn run(args: Args) -> anyhow::Result<ExitCode> {
+    let Args { preset, out, seed } = args;
+    simulate(&preset, &out, seed)
+}
+
+fn simulate(preset: &str, out: &std::path::Path, seed: u64) -> anyhow::Result<ExitCode> {
+    let preset: Preset = preset.parse().map_err(|e: wheat3dgs::sim::SimError| usage(e.to_string()))?;
+    let summary = wheat3dgs::sim::write_dataset(preset, seed, out)
+        .with_context(|| format!("simulating preset {preset} into {}", out.display()))?;
+    let i = &summary.info;
+    let t = &summary.timings;
+    println!(
+        "{}: preset {} seed {}: {} heads ({} seen), {} views {}x{}, {} visible head instances, {} sparse points",
+        out.display(),
+        i.preset,
+        i.seed,
+        i.n_heads,
+        i.heads_seen,
+        i.n_views,
+        i.width,
+        i.height,
+        i.visible_instances,
+        i.n_points3d
+    );
+    println!(
+        "time: {:.2} s total ({:.2} s scene, {:.2} s shadows, {:.2} s per view)",
+        t.total_s,
+        t.generate_s,
+        t.shadow_map_s,
+        t.mean_render_s()
+    );
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,89 @@
+//! `wheatd train`: Train 3D Gaussian Splatting on a dataset: writes gaussians.ply, metrics.json (held-out
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+
+use super::usage;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// The dataset folder (images/, sparse/0, optional plot.json).
+    pub dataset: PathBuf,
+    /// Output folder (created; existing files are overwritten).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Training steps (the reference trains 15000). Shorter runs compress the schedules'
+    /// phases by steps/15000 (densification window, opacity-reset and SH-degree intervals,
+    /// position learning-rate decay); densification stays every 100 steps.
+    #[arg(long, default_value_t = wheat3dgs::splat::train::REFERENCE_STEPS)]
+    pub steps: u64,
+    /// Compute backend: `cpu` (the reference implementation) or `vulkan` (the whole step on
+    /// a Vulkan device; without one it falls back to `cpu` with a warning).
+    #[arg(long, default_value = "cpu")]
+    pub backend: String,
+    /// Vulkan device for `--backend vulkan`: `auto` (prefers a discrete GPU), an index or a
+    /// name substring as listed in the error for a wrong value.
+    #[arg(long, default_value = "auto")]
+    pub device: String,
+    /// Hard cap on the number of Gaussians (edge memory budget); densification keeps the
+    /// highest-gradient candidates that fit. No cap by default.
+    #[arg(long)]
+    pub max_gaussians: Option<usize>,
+    /// Seed of the random initial points, the view order and the split samples.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// RAM budget for decoded training images, MiB (least recently used ones are dropped).
+    #[arg(long, default_value_t = 1024)]
+    pub image_cache_mb: u64,
+}
+
+pub fn run(args: Args) -> anyhow::Result<ExitCode> {
+    let Args { dataset, out, steps, backend, device, max_gaussians, seed, image_cache_mb } = args;
+    train(&dataset, &out, steps, &backend, &device, max_gaussians, seed, image_cache_mb)
+}
+
+fn train(
+    dataset: &std::path::Path,
+    out: &std::path::Path,
+    steps: u64,
+    backend: &str,
+    device: &str,
+    max_gaussians: Option<usize>,
+    seed: u64,
+    image_cache_mb: u64,
+) -> anyhow::Result<ExitCode> {
+    use wheat3dgs::splat::train::{self, BackendKind, TrainConfig, TrainProgress};
+    let backend: BackendKind = backend.parse().map_err(|e: train::TrainError| usage(e.to_string()))?;
+    let device: wheat3dgs::splat::vulkan::DeviceSelector =
+        device.parse().map_err(|e| usage(format!("--device: {e}")))?;
+    let config = TrainConfig {
+        seed,
+        max_gaussians,
+        image_cache_bytes: image_cache_mb.saturating_mul(1 << 20),
+        ..TrainConfig::for_steps(steps)
+    };
+    config.validate().map_err(|e| usage(e.to_string()))?;
+    let mut progress = TrainProgress::new(steps);
+    let result = train::train_on(dataset, out, &config, backend, &device, |s| progress.update(s));
+    progress.finish();
+    let m = result.with_context(|| format!("training on {}", dataset.display()))?;
+    let fmt = |v: Option<f32>, d: usize| v.map_or_else(|| "n/a".to_string(), |x| format!("{x:.d$}"));
+    println!(
+        "{}: {} steps ({} backend, seed {}) in {:.1} s ({:.2} steps/s): {} Gaussians, final loss {:.4}, \
+         held-out PSNR {} dB SSIM {}, peak memory {}",
+        out.display(),
+        m.steps,
+        m.backend,
+        m.seed,
+        m.time_s.train_s,
+        m.steps_per_s,
+        m.gaussians,
+        m.final_loss,
+        fmt(m.psnr, 2),
+        fmt(m.ssim, 3),
+        m.peak_rss_bytes.map_or_else(|| "n/a".to_string(), train::memory::human_bytes)
+    );
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,102 @@
+//! `wheatd traits`: Measure every per-head point cloud (`<id>.ply` or `<id>.txt` xyz, metres) of a folder, or
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use super::usage;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Folder of per-head point clouds, or a `gaussians.ply` with instance labels.
+    pub heads_dir: PathBuf,
+    /// For a `gaussians.ply`: each head's cloud is its Gaussian centres (`centres`, the
+    /// reference), points drawn from its splats (`splats`), or `auto` (centres when there
+    /// are enough for the clustering).
+    #[arg(long, value_enum, default_value_t = wheat3dgs::phenotype::HeadCloud::Auto)]
+    pub head_cloud: wheat3dgs::phenotype::HeadCloud,
+    /// Output `heads.csv`.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// `plot.json` for row/genotype assignment (rows.csv and ANOVA need it).
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+    /// Output `rows.csv` (default: `rows.csv` beside `--out`; written only with `--plot`).
+    #[arg(long)]
+    pub rows: Option<PathBuf>,
+    /// Seed of the per-head subsampling.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+pub fn run(args: Args) -> anyhow::Result<ExitCode> {
+    let Args { heads_dir, head_cloud, out, plot, rows, seed } = args;
+    traits(&heads_dir, head_cloud, &out, plot, rows, seed)
+}
+
+fn traits(
+    heads_dir: &Path,
+    head_cloud: wheat3dgs::phenotype::HeadCloud,
+    out: &Path,
+    plot: Option<PathBuf>,
+    rows: Option<PathBuf>,
+    seed: u64,
+) -> anyhow::Result<ExitCode> {
+    use wheat3dgs::phenotype::{batch, rows as prow, TraitParams};
+    if rows.is_some() && plot.is_none() {
+        return Err(usage("--rows needs --plot (rows come from plot.json)"));
+    }
+    let plot = plot.map(|p| wheat3dgs::store::plot::PlotInfo::read(&p)).transpose()?;
+    let t = std::time::Instant::now();
+    let params = TraitParams::default();
+    let measured = if heads_dir.is_file() {
+        let ply = wheat3dgs::splat::ply::load_ply(heads_dir)?;
+        let Some(inst) = ply.instances else {
+            anyhow::bail!(
+                "{}: expected an `instance` property (a model labelled by `wheatd segment`), found none",
+                heads_dir.display()
+            );
+        };
+        let seg_path = heads_dir.with_file_name("segmentation.json");
+        let seg: Option<wheat3dgs::segment3d::SegmentationReport> =
+            if seg_path.is_file() { Some(wheat3dgs::store::atomic::read_json(&seg_path)?) } else { None };
+        wheat3dgs::pipeline::measure_heads(
+            &ply.gaussians,
+            &inst.labels,
+            heads_dir,
+            seg.as_ref(),
+            head_cloud,
+            &params,
+            plot.as_ref(),
+            seed,
+        )?
+    } else {
+        batch::measure_folder(heads_dir, &params, plot.as_ref(), seed)?
+    };
+    let records: Vec<_> = measured.iter().map(|m| m.record.clone()).collect();
+    wheat3dgs::store::heads::write_heads_csv(out, &records)?;
+    let ok = measured.iter().filter(|m| m.reason().is_none()).count();
+    println!(
+        "{}: {} heads, {} measured, in {:.2} s",
+        out.display(),
+        measured.len(),
+        ok,
+        t.elapsed().as_secs_f64()
+    );
+    for m in measured.iter().filter(|m| m.reason().is_some()) {
+        println!("  head {}: no traits: {}", m.record.id, m.reason().unwrap_or_default());
+    }
+    if let Some(plot) = &plot {
+        let rows_path = rows.unwrap_or_else(|| out.with_file_name("rows.csv"));
+        let summaries = prow::row_summaries(&records, Some(plot));
+        prow::write_rows_csv(&rows_path, &summaries)?;
+        let anova = prow::anova_by_trait(&records);
+        println!("{}: {} rows", rows_path.display(), summaries.len());
+        for tr in [prow::Trait::Length, prow::Trait::Width, prow::Trait::Volume] {
+            match anova.get(tr) {
+                Some(a) => println!("  ANOVA {}: F = {:.2}, p = {:.3e}", tr.column(), a.f, a.p),
+                None => println!("  ANOVA {}: not computable", tr.column()),
+            }
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
