@@ -1,4 +1,4 @@
-//! `wheatd check-config`: Validate a config file; every error names its key path (exit 2 on errors).
+//! `wheatd check-config`: validate a config file; every error names its key path (exit 2 on errors).
 
 use std::path::PathBuf;
 use std::process::ExitCode;

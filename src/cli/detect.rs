@@ -1,4 +1,5 @@
-//! `wheatd detect`: 2D wheat head detection and segmentation of every view: writes DATASET/masks/<view>.json
+//! `wheatd detect`: 2D wheat head detection and segmentation of every view into
+//! `DATASET/masks/<view>.json`, scored against `gt/masks` when the dataset has them.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;

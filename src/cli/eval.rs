@@ -1,4 +1,5 @@
-//! `wheatd eval traits|masks`: agreement of traits and of novel-view masks with a reference.
+//! `wheatd eval traits|masks|budget`: agreement of traits and of novel-view masks with a
+//! reference, and the error budget of a simulated plot.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -15,6 +16,12 @@ pub enum EvalCommand {
     /// Novel-view instance masks against ground truth on the held-out views (cameras 11, 12):
     /// pixel IoU/precision/recall/F1, instance precision/recall, merged and split heads.
     Masks(MasksArgs),
+    /// Error budget of a simulated plot: the same plot measured with ground truth substituted
+    /// stage by stage (exact surfaces; a model built from the ground truth + gt masks; the
+    /// trained model + gt masks; the pipeline's own heads), each with every trait method:
+    /// heads recovered, precision, per-trait median bias, MAPE and rho, row-mean errors.
+    /// Writes OUT/budget.json and OUT/<stage>-<method>/heads.csv; prints the table.
+    Budget(Box<BudgetArgs>),
 }
 
 #[derive(clap::Args)]
@@ -50,11 +57,33 @@ pub struct MasksArgs {
     pub json: bool,
 }
 
+#[derive(clap::Args)]
+pub struct BudgetArgs {
+    /// The simulated dataset folder (with gt/).
+    pub dataset: PathBuf,
+    /// Output folder (created).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// A `wheatd process` result of the dataset to measure; default: the pipeline runs into
+    /// OUT/result with the options below.
+    #[arg(long)]
+    pub result: Option<PathBuf>,
+    /// Trait methods to measure every stage with, comma-separated: reference, extent.
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "reference,extent")]
+    pub method: Vec<wheat3dgs::phenotype::TraitMethod>,
+    /// Print budget.json instead of the table.
+    #[arg(long)]
+    pub json: bool,
+    #[command(flatten)]
+    pub process: wheat3dgs::pipeline::cli::ProcessArgs,
+}
+
 pub fn run(what: EvalCommand) -> anyhow::Result<ExitCode> {
     match what {
         EvalCommand::Traits(TraitsArgs { pred, reference, match_by, tolerance_cm, json }) => {
             eval_traits(&pred, &reference, &match_by, tolerance_cm, json)
         }
+        EvalCommand::Budget(a) => eval_budget(*a),
         EvalCommand::Masks(MasksArgs { dataset, result, iou, json }) => {
             eval_masks(&dataset, &result, iou, json)
         }
@@ -131,6 +160,23 @@ fn eval_masks(dataset: &Path, result: &Path, iou: f64, json: bool) -> anyhow::Re
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
         report.summary_lines().iter().for_each(|l| println!("{l}"));
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn eval_budget(a: BudgetArgs) -> anyhow::Result<ExitCode> {
+    use wheat3dgs::pipeline::{budget, cli, PipelineError};
+    let process = cli::options_from_args(&a.process).map_err(|e| usage(e.to_string()))?;
+    let opts = budget::BudgetOptions { result: a.result, process, methods: a.method };
+    let report = budget::budget(&a.dataset, &a.out, &opts).map_err(|e| match e {
+        e @ PipelineError::Options(_) => usage(e.to_string()),
+        e => anyhow::Error::new(e).context(format!("error budget of {}", a.dataset.display())),
+    })?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        report.table().iter().for_each(|l| println!("{l}"));
+        println!("{}: budget.json", a.out.display());
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -1,4 +1,4 @@
-//! `wheatd segment`: 3D wheat head instances from per-view masks and RESULT/gaussians.ply (FlashSplat lifting,
+//! `wheatd segment`: 3D wheat head instances from per-view masks and `RESULT/gaussians.ply`.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;

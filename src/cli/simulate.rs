@@ -1,4 +1,4 @@
-//! `wheatd simulate`: Write a synthetic plot dataset with exact ground truth (same seed, same bytes).
+//! `wheatd simulate`: write a synthetic plot dataset with exact ground truth (same seed, same bytes).
 
 use std::path::PathBuf;
 use std::process::ExitCode;

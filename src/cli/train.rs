@@ -1,4 +1,4 @@
-//! `wheatd train`: Train 3D Gaussian Splatting on a dataset: writes gaussians.ply, metrics.json (held-out
+//! `wheatd train`: 3D Gaussian Splatting on a dataset (`gaussians.ply`, `metrics.json`, renders).
 
 use std::path::PathBuf;
 use std::process::ExitCode;

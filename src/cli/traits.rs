@@ -1,4 +1,5 @@
-//! `wheatd traits`: Measure every per-head point cloud (`<id>.ply` or `<id>.txt` xyz, metres) of a folder, or
+//! `wheatd traits`: measure every per-head point cloud of a folder, or every head of a segmented
+//! `gaussians.ply`, with the pipeline's own traits stage.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -26,11 +27,15 @@ pub struct Args {
     /// Seed of the per-head subsampling.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Trait method: reference (the paper's code) or extent (tip to tip, widest cross-section,
+    /// sum of slice ellipses).
+    #[arg(long, value_enum, default_value_t = wheat3dgs::phenotype::TraitMethod::Reference)]
+    pub method: wheat3dgs::phenotype::TraitMethod,
 }
 
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
-    let Args { heads_dir, head_cloud, out, plot, rows, seed } = args;
-    traits(&heads_dir, head_cloud, &out, plot, rows, seed)
+    let Args { heads_dir, head_cloud, out, plot, rows, seed, method } = args;
+    traits(&heads_dir, head_cloud, &out, plot, rows, seed, method)
 }
 
 fn traits(
@@ -40,6 +45,7 @@ fn traits(
     plot: Option<PathBuf>,
     rows: Option<PathBuf>,
     seed: u64,
+    method: wheat3dgs::phenotype::TraitMethod,
 ) -> anyhow::Result<ExitCode> {
     use wheat3dgs::phenotype::{batch, rows as prow, TraitParams};
     if rows.is_some() && plot.is_none() {
@@ -47,7 +53,7 @@ fn traits(
     }
     let plot = plot.map(|p| wheat3dgs::store::plot::PlotInfo::read(&p)).transpose()?;
     let t = std::time::Instant::now();
-    let params = TraitParams::default();
+    let params = TraitParams { method, ..TraitParams::default() };
     let measured = if heads_dir.is_file() {
         let ply = wheat3dgs::splat::ply::load_ply(heads_dir)?;
         let Some(inst) = ply.instances else {

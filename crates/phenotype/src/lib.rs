@@ -26,6 +26,7 @@
 pub mod agreement;
 pub mod batch;
 pub mod clean;
+pub mod extent;
 pub mod hull;
 pub mod mcd;
 pub mod params;
@@ -40,7 +41,7 @@ pub(crate) mod shapes;
 
 pub use agreement::{agreement, AgreementParams, AgreementReport};
 pub use batch::{measure_folder, MeasuredHead};
-pub use params::TraitParams;
+pub use params::{TraitMethod, TraitParams};
 pub use rows::{anova_by_trait, row_summaries, write_rows_csv, RowSummary, Trait};
 pub use splats::HeadCloud;
 pub use traits::{measure_head, Degenerate, HeadMeasurement, HeadTraits};

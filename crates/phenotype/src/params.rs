@@ -5,6 +5,7 @@
 //! interprets a reference parameter, the field documentation says how.
 
 use serde::{Deserialize, Serialize};
+use wheat3dgs_core::ConfigIssue;
 
 use super::{PhenotypeError, Result};
 
@@ -47,6 +48,31 @@ pub struct TraitParams {
     pub length_percentiles: [f64; 2],
     /// Width = 2 × this percentile of |distance to the PC1-PC2 plane|. Reference: 99.
     pub width_percentile: f64,
+    /// How length, width and volume are read from the cleaned cloud: `reference` (the
+    /// paper's code: percentile-trimmed 2D curve, 2 x P99 |PC3|, convex hull) or `extent`
+    /// (tip-to-tip 3D central curve, widest cross-section, sum of slice ellipses; see
+    /// [`extent`](super::extent)). Reference: `reference`.
+    pub method: TraitMethod,
+}
+
+/// How traits are read from a cleaned cloud; see [`TraitParams::method`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum TraitMethod {
+    /// The paper's public code.
+    #[default]
+    Reference,
+    /// Whole extent along a 3D central curve ([`extent`](super::extent)).
+    Extent,
+}
+
+impl TraitMethod {
+    pub fn name(self) -> &'static str {
+        match self {
+            TraitMethod::Reference => "reference",
+            TraitMethod::Extent => "extent",
+        }
+    }
 }
 
 impl Default for TraitParams {
@@ -64,15 +90,16 @@ impl Default for TraitParams {
             spline_samples: 1000,
             length_percentiles: [0.5, 99.5],
             width_percentile: 99.0,
+            method: TraitMethod::Reference,
         }
     }
 }
 
 impl TraitParams {
-    /// Every problem as `(key, message)`, keys relative to this struct; empty when valid.
-    pub fn validate(&self) -> Vec<(String, String)> {
+    /// Every problem, key paths relative to this struct; empty when valid.
+    pub fn validate(&self) -> Vec<ConfigIssue> {
         let mut issues = Vec::new();
-        let mut push = |k: &str, m: String| issues.push((k.to_string(), m));
+        let mut push = |k: &str, m: String| issues.push(ConfigIssue::new(k, m));
         if self.subsample_max_points < 4 {
             push("subsample_max_points", format!("must be >= 4, found {}", self.subsample_max_points));
         }
@@ -117,7 +144,7 @@ impl TraitParams {
     pub fn check(&self) -> Result<()> {
         match self.validate().into_iter().next() {
             None => Ok(()),
-            Some((key, message)) => Err(PhenotypeError::InvalidParam { key, message }),
+            Some(ConfigIssue { path, message }) => Err(PhenotypeError::InvalidParam { key: path, message }),
         }
     }
 }
@@ -160,7 +187,7 @@ mod tests {
             hdbscan_min_cluster_size: 1,
             ..TraitParams::default()
         };
-        let keys: Vec<String> = p.validate().into_iter().map(|(k, _)| k).collect();
+        let keys: Vec<String> = p.validate().into_iter().map(|i| i.path).collect();
         assert_eq!(
             keys,
             ["hdbscan_min_cluster_size", "sor_k", "spline_s", "length_percentiles", "width_percentile"]

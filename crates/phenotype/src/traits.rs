@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 
 use super::clean::{clean, CleanStats};
 use super::hull::convex_hull_volume;
-use super::params::TraitParams;
+use super::params::{TraitMethod, TraitParams};
 use super::spline::{fit_and_sample, polyline_length, CurveKind};
 use super::stats::percentile_sorted;
 use super::{PhenotypeError, Result};
@@ -127,6 +127,17 @@ pub fn extract_traits(
     points: &[[f64; 3]],
     params: &TraitParams,
 ) -> Result<(HeadTraits, TraitDetails), Degenerate> {
+    extract_traits_with_raw(points, None, params)
+}
+
+/// [`extract_traits`] with the head's cloud before cleaning (same frame): the `extent` method
+/// follows the central curve into it to reach the tips that cleaning trimmed (see
+/// [`extent`](super::extent)); the reference method ignores it.
+pub fn extract_traits_with_raw(
+    points: &[[f64; 3]],
+    raw: Option<&[[f64; 3]]>,
+    params: &TraitParams,
+) -> Result<(HeadTraits, TraitDetails), Degenerate> {
     if points.len() < 4 {
         return Err(Degenerate::TooFewPoints { stage: "for trait extraction".into(), n: points.len() });
     }
@@ -142,6 +153,19 @@ pub fn extract_traits(
         return Err(Degenerate::Planar { sd_m: sd });
     }
     let local: Vec<[f64; 3]> = points.iter().map(|p| pc.project(p)).collect();
+    let inclination = pc.axes[0][2].abs().clamp(0.0, 1.0).acos().to_degrees();
+    if params.method == TraitMethod::Extent {
+        let raw_local: Option<Vec<[f64; 3]>> = raw.map(|r| r.iter().map(|p| pc.project(p)).collect());
+        let e = super::extent::extent_with_tips(&local, raw_local.as_deref())?;
+        let traits = HeadTraits {
+            length_m: e.length_m,
+            width_m: e.width_m,
+            volume_m3: e.volume_m3,
+            curvature: e.length_m / e.chord_m,
+            inclination_deg: inclination,
+        };
+        return Ok((traits, TraitDetails { curve: CurveKind::Cubic, sd_m: sd }));
+    }
 
     // Length and curvature.
     let x: Vec<f64> = local.iter().map(|p| p[0]).collect();
@@ -173,7 +197,6 @@ pub fn extract_traits(
     // Volume (of the centred cloud, same as of the original).
     let volume = convex_hull_volume(&local).map_err(|e| Degenerate::Hull { message: e.to_string() })?;
 
-    let inclination = pc.axes[0][2].abs().clamp(0.0, 1.0).acos().to_degrees();
     let traits = HeadTraits {
         length_m: length,
         width_m: width,
@@ -256,7 +279,7 @@ pub fn measure_head(points: &[[f64; 3]], params: &TraitParams, seed: u64) -> Res
         let d = Degenerate::TooFewPoints { stage: "after cleaning".into(), n: cleaned.len() };
         return Ok(degenerate(centre, cleaned.len(), stats, d));
     }
-    match extract_traits(&cleaned, params) {
+    match extract_traits_with_raw(&cleaned, Some(&local), params) {
         Ok((traits, details)) => Ok(HeadMeasurement {
             centre,
             n_points: cleaned.len(),

@@ -90,9 +90,7 @@ impl PipelineConfig {
         if self.max_concurrent == 0 {
             v.push(ConfigIssue::new("max_concurrent", "must be >= 1"));
         }
-        for (key, message) in self.traits.validate() {
-            v.push(ConfigIssue::new(format!("traits.{key}"), message));
-        }
+        v.extend(self.traits.validate().into_iter().map(|i| i.under("traits")));
         v.extend(self.perceive.validate().into_iter().map(|i| i.under("perceive")));
         v
     }

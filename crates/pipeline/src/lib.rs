@@ -26,6 +26,7 @@
 //! dataset, options and seed give the same `gaussians.ply`, `heads/`, `heads.csv`, `rows.csv`
 //! and `summary.json` bytes on the CPU backend; `metrics.json` and the report contain timings.
 
+pub mod budget;
 pub mod cli;
 pub mod config;
 pub mod manifest;

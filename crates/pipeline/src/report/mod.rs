@@ -37,6 +37,40 @@ pub enum ReportError {
 }
 
 /// Escapes text for HTML.
+/// The error budget (`wheatd eval budget`) as a table: one row per stage and trait method.
+fn budget_section(h: &mut String, b: &crate::budget::BudgetReport) {
+    use wheat3dgs_phenotype::Trait;
+    h.push_str("<h2>Error budget (ground truth substituted stage by stage)</h2>\n<table><tr><th>stage</th><th>method</th><th>heads</th><th>recall</th><th>precision</th>");
+    for t in ["length", "width", "volume"] {
+        let _ = write!(h, "<th>{t} bias %</th><th>{t} MAPE %</th><th>{t} &rho;</th>");
+    }
+    h.push_str("</tr>\n");
+    let f = |v: Option<f64>, d: usize| v.map_or("-".to_string(), |x| format!("{x:.d$}"));
+    for s in &b.stages {
+        let _ = write!(
+            h,
+            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{:.3}</td><td>{:.3}</td>",
+            esc(&s.stage),
+            s.method.name(),
+            s.heads,
+            s.recall,
+            s.precision
+        );
+        for tr in [Trait::Length, Trait::Width, Trait::Volume] {
+            let t = s.traits.iter().find(|t| t.trait_ == tr);
+            let _ = write!(
+                h,
+                "<td>{}</td><td>{}</td><td>{}</td>",
+                f(t.and_then(|t| t.median_bias_pct), 1),
+                f(t.and_then(|t| t.mape), 1),
+                f(t.and_then(|t| t.rho), 2)
+            );
+        }
+        h.push_str("</tr>\n");
+    }
+    h.push_str("</table>\n<p>bias: median of estimate / truth - 1. Stage a measures the simulator's exact surfaces, b a model built from the ground truth lifted with gt masks, c the trained model lifted with gt masks, d the pipeline's own heads.</p>\n");
+}
+
 pub fn esc(s: &str) -> String {
     s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;")
 }
@@ -272,6 +306,11 @@ pub fn write_result_report(ds: &Dataset, out: &Path) -> Result<Vec<String>, Repo
         c.measured_heads,
         c.detected_instances.map_or_else(|| "masks reused".to_string(), |n| n.to_string())
     );
+    let budget_path = out.join("budget.json");
+    if budget_path.is_file() {
+        let b: crate::budget::BudgetReport = read_json(&budget_path)?;
+        budget_section(&mut h, &b);
+    }
     let stages: Vec<(String, f64)> = metrics.timings.iter().map(|t| (t.stage.clone(), t.seconds)).collect();
     plots::timings_png(&out.join("report-timings.png"), &stages)?;
     files.push("report-timings.png".to_string());
