@@ -11,10 +11,14 @@ pub struct Args {
     /// Folder of per-head point clouds, or a `gaussians.ply` with instance labels.
     pub heads_dir: PathBuf,
     /// For a `gaussians.ply`: each head's cloud is its Gaussian centres (`centres`, the
-    /// reference), points drawn from its splats (`splats`), or `auto` (centres when there
-    /// are enough for the clustering).
+    /// reference), points drawn from its splats (`splats`), `auto` (centres when there are
+    /// enough for the clustering) or the surface of its visual hull in the training views
+    /// (`hull`, needs `--dataset`).
     #[arg(long, value_enum, default_value_t = wheat3dgs::phenotype::HeadCloud::Auto)]
     pub head_cloud: wheat3dgs::phenotype::HeadCloud,
+    /// The dataset whose training cameras the `hull` cloud is carved in (needed by it only).
+    #[arg(long)]
+    pub dataset: Option<PathBuf>,
     /// Output `heads.csv`.
     #[arg(long)]
     pub out: PathBuf,
@@ -34,13 +38,15 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
-    let Args { heads_dir, head_cloud, out, plot, rows, seed, method } = args;
-    traits(&heads_dir, head_cloud, &out, plot, rows, seed, method)
+    let Args { heads_dir, head_cloud, dataset, out, plot, rows, seed, method } = args;
+    traits(&heads_dir, head_cloud, dataset, &out, plot, rows, seed, method)
 }
 
+#[allow(clippy::too_many_arguments)]
 fn traits(
     heads_dir: &Path,
     head_cloud: wheat3dgs::phenotype::HeadCloud,
+    dataset: Option<PathBuf>,
     out: &Path,
     plot: Option<PathBuf>,
     rows: Option<PathBuf>,
@@ -62,6 +68,15 @@ fn traits(
                 heads_dir.display()
             );
         };
+        let cameras = match (&dataset, head_cloud) {
+            (Some(d), _) => {
+                wheat3dgs::pipeline::training_cameras(&wheat3dgs::store::dataset::Dataset::open(d)?)?
+            }
+            (None, wheat3dgs::phenotype::HeadCloud::Hull) => {
+                return Err(usage("--head-cloud hull needs --dataset (the cameras the hull is carved in)"))
+            }
+            (None, _) => Vec::new(),
+        };
         let seg_path = heads_dir.with_file_name("segmentation.json");
         let seg: Option<wheat3dgs::segment3d::SegmentationReport> =
             if seg_path.is_file() { Some(wheat3dgs::store::atomic::read_json(&seg_path)?) } else { None };
@@ -71,6 +86,7 @@ fn traits(
             heads_dir,
             seg.as_ref(),
             head_cloud,
+            &cameras,
             &params,
             plot.as_ref(),
             seed,

@@ -143,6 +143,32 @@ pub fn measure_folder(
         .collect()
 }
 
+/// Measures clouds built elsewhere (`(id, points)`, ids ascending), each with its own seed, as
+/// [`measure_folder`] does; `source` is recorded for every head.
+pub fn measure_clouds(
+    clouds: &[(u32, Vec<[f64; 3]>)],
+    params: &TraitParams,
+    plot: Option<&PlotInfo>,
+    seed: u64,
+    source: &Path,
+) -> Result<Vec<MeasuredHead>> {
+    params.check()?;
+    clouds
+        .par_iter()
+        .map(|(id, pts)| {
+            let m = measure_head(pts, params, head_seed(seed, *id)).map_err(|e| PhenotypeError::File {
+                path: source.to_path_buf(),
+                message: format!("head {id}: {e}"),
+            })?;
+            Ok(MeasuredHead {
+                record: head_record(*id, &m, plot),
+                measurement: m,
+                source: source.to_path_buf(),
+            })
+        })
+        .collect()
+}
+
 /// Measures every labelled head of a segmented model: head `id` is the Gaussians whose label is
 /// `id` (labels as in `gaussians.ply`'s `instance`, 0 = none), its cloud chosen by `cloud`
 /// ([`HeadCloud`]: centres, or `params.subsample_max_points` samples drawn from the splats).

@@ -19,6 +19,13 @@
 //!   of the whole cloud, which a reconstruction that misses the head's unlit side halves.
 //! - Volume: sum over slices of the ellipse area `pi/4 x major x minor` times the slice's arc
 //!   length (the reference: convex hull, which bridges concavities and the space between blobs).
+//! - Clouds whose extent along the cameras' view is not observed (the `hull` head cloud: a rig
+//!   whose cameras all look within ~22° of nadir bounds a head's silhouette, not its
+//!   thickness along the view) are read with the view axis ([`extent_with_tips_across`]):
+//!   each section's width is its extent across the view, and the section is taken as round
+//!   (area `pi/4 x width²`). That is an assumption about the unseen side, not a measurement of
+//!   it: a head whose section has aspect `a:b` across/along the view gets volume `a/b` times
+//!   its own.
 //!
 //! Nothing here is fitted to the simulator: every quantity is a geometric reading of the cloud.
 
@@ -78,6 +85,21 @@ pub fn extent(local: &[[f64; 3]]) -> Result<Extent, Degenerate> {
 
 /// [`extent`], the length extended into `raw` (the cloud before cleaning, same frame).
 pub fn extent_with_tips(local: &[[f64; 3]], raw: Option<&[[f64; 3]]>) -> Result<Extent, Degenerate> {
+    extent_with_tips_across(local, raw, None)
+}
+
+/// A view axis whose trace in the slices' plane is shorter than this (the head points along
+/// the view) leaves the sections to their principal extents.
+pub const MIN_VIEW_TRACE: f64 = 0.3;
+
+/// [`extent_with_tips`]; with `across` (a unit direction in the slices' (PC2, PC3) plane: the
+/// one across the cameras' view) every section's width is its extent along `across` and the
+/// section is taken as round, for clouds whose extent along the view is not observed.
+pub fn extent_with_tips_across(
+    local: &[[f64; 3]],
+    raw: Option<&[[f64; 3]]>,
+    across: Option<[f64; 2]>,
+) -> Result<Extent, Degenerate> {
     let x: Vec<f64> = local.iter().map(|p| p[0]).collect();
     let (lo, hi) = x.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
     if !(hi > lo) {
@@ -124,7 +146,13 @@ pub fn extent_with_tips(local: &[[f64; 3]], raw: Option<&[[f64; 3]]>) -> Result<
     let mut volume = 0.0;
     let step = (hi - lo) / SLICES as f64;
     for (k, off) in by_slice.iter().enumerate() {
-        let ext = slice_extent(off);
+        let ext = match across {
+            Some(a) => {
+                let w = extent_along(off, a);
+                [w, w]
+            }
+            None => slice_extent(off),
+        };
         let u0 = lo + step * k as f64;
         volume += std::f64::consts::FRAC_PI_4 * ext[0] * ext[1] * arc(u0, u0 + step, 16);
         slices.push(ext);
@@ -175,6 +203,20 @@ fn tip_run(raw: &[[f64; 3]], e: [f64; 3], d: [f64; 3], radius: f64, max_s: f64) 
         reach = v;
     }
     reach
+}
+
+/// `P99.5 - P0.5` of the offsets along the unit direction `a` (0 with too few points).
+fn extent_along(off: &[[f64; 2]], a: [f64; 2]) -> f64 {
+    if off.len() < MIN_SLICE_POINTS {
+        return 0.0;
+    }
+    let mut proj: Vec<f64> = off.iter().map(|p| p[0] * a[0] + p[1] * a[1]).collect();
+    proj.sort_by(f64::total_cmp);
+    let [lo, hi] = SLICE_PERCENTILES;
+    match (percentile_sorted(&proj, lo), percentile_sorted(&proj, hi)) {
+        (Some(l), Some(h)) => h - l,
+        _ => 0.0,
+    }
 }
 
 /// (major, minor) extent of one slice's offsets from the curve.
@@ -238,6 +280,27 @@ mod tests {
     }
 
     /// A head missing its unlit half (only points facing +z): the width across it is kept.
+    /// A hull stretched along the view (here Z: a 8 x 1.2 x 3.2 cm ellipsoid, its thickness
+    /// along the view 2.7 times its width): read across the view the width is the true 1.2 cm
+    /// within 3 % and the volume that of the round section of it within 6 %, where the principal
+    /// extents read the stretched 3.2 cm.
+    #[test]
+    fn read_across_the_view_a_stretched_hull_gives_the_observed_width_and_a_round_section() {
+        use crate::params::TraitParams;
+        let (a, b, c) = (0.04, 0.006, 0.016);
+        let mut rng = shapes::rng(13);
+        let pts = shapes::ellipsoid_surface(&mut rng, 20000, [a, b, c], [0.2, 0.3, 0.7]);
+        let params = TraitParams { method: crate::params::TraitMethod::Extent, ..TraitParams::default() };
+        let (free, _) = crate::traits::extract_traits(&pts, &params).unwrap();
+        assert!(free.width_m > 0.9 * 2.0 * c, "{free:?}");
+        let across = TraitParams { view_axis: Some([0.0, 0.0, -1.0]), ..params };
+        let (t, _) = crate::traits::extract_traits(&pts, &across).unwrap();
+        assert!((t.width_m - 2.0 * b).abs() < 0.03 * 2.0 * b, "{t:?}");
+        let round = 4.0 / 3.0 * PI * a * b * b;
+        assert!((t.volume_m3 / round - 1.0).abs() < 0.06, "{} vs {round}", t.volume_m3);
+        assert!((t.length_m - 2.0 * a).abs() < 0.02 * 2.0 * a, "{t:?}");
+    }
+
     #[test]
     fn half_shell_keeps_the_width_across() {
         let (a, b) = (0.04, 0.006);

@@ -53,6 +53,12 @@ pub struct TraitParams {
     /// (tip-to-tip 3D central curve, widest cross-section, sum of slice ellipses; see
     /// [`extent`](super::extent)). Reference: `reference`.
     pub method: TraitMethod,
+    /// The cameras' mean viewing direction (world, unit), set by the pipeline for clouds whose
+    /// extent along it is not observed (the `hull` head cloud): the `extent` method then reads
+    /// each cross-section's width across the view and takes the section as round (see
+    /// [`extent`](super::extent)). Not a config key.
+    #[serde(skip)]
+    pub view_axis: Option<[f64; 3]>,
 }
 
 /// How traits are read from a cleaned cloud; see [`TraitParams::method`].
@@ -91,6 +97,7 @@ impl Default for TraitParams {
             length_percentiles: [0.5, 99.5],
             width_percentile: 99.0,
             method: TraitMethod::Reference,
+            view_axis: None,
         }
     }
 }

@@ -40,6 +40,11 @@ pub enum HeadCloud {
     /// Centres when the head has at least `4 × hdbscan_min_cluster_size` Gaussians, else splats.
     #[default]
     Auto,
+    /// The surface of the solid carved from the instance's own rendered silhouettes in every
+    /// training view (`segment3d::hull`); needs the dataset's cameras, so it is built by the
+    /// pipeline, not here ([`measure_gaussian_heads`](crate::batch::measure_gaussian_heads)
+    /// treats it as `auto`).
+    Hull,
 }
 
 impl HeadCloud {
@@ -49,6 +54,7 @@ impl HeadCloud {
             HeadCloud::Centres => "centres",
             HeadCloud::Splats => "splats",
             HeadCloud::Auto => "auto",
+            HeadCloud::Hull => "hull",
         }
     }
 
@@ -57,7 +63,7 @@ impl HeadCloud {
         match self {
             HeadCloud::Centres => false,
             HeadCloud::Splats => true,
-            HeadCloud::Auto => n_gaussians < 4 * min_cluster_size.max(1),
+            HeadCloud::Auto | HeadCloud::Hull => n_gaussians < 4 * min_cluster_size.max(1),
         }
     }
 }

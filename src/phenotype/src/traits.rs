@@ -156,7 +156,17 @@ pub fn extract_traits_with_raw(
     let inclination = pc.axes[0][2].abs().clamp(0.0, 1.0).acos().to_degrees();
     if params.method == TraitMethod::Extent {
         let raw_local: Option<Vec<[f64; 3]>> = raw.map(|r| r.iter().map(|p| pc.project(p)).collect());
-        let e = super::extent::extent_with_tips(&local, raw_local.as_deref())?;
+        let across = params.view_axis.and_then(|v| {
+            // The view axis in the principal frame; the slices' offsets are in its (PC2, PC3)
+            // plane, and the observed width runs perpendicular to the view's trace there.
+            let (vy, vz) = (
+                pc.axes[1].iter().zip(&v).map(|(a, b)| a * b).sum::<f64>(),
+                pc.axes[2].iter().zip(&v).map(|(a, b)| a * b).sum::<f64>(),
+            );
+            let n = (vy * vy + vz * vz).sqrt();
+            (n > super::extent::MIN_VIEW_TRACE).then(|| [-vz / n, vy / n])
+        });
+        let e = super::extent::extent_with_tips_across(&local, raw_local.as_deref(), across)?;
         let traits = HeadTraits {
             length_m: e.length_m,
             width_m: e.width_m,

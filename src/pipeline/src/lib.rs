@@ -236,23 +236,47 @@ pub fn backend_kind(b: SplatBackend) -> Result<BackendKind, TrainError> {
 }
 
 /// The traits stage on a segmented model, the one implementation behind `wheatd process` and
-/// `wheatd traits`: every labelled head of `g` measured ([`batch::measure_gaussian_heads`]),
-/// with the views it was seen in from the segmentation report when there is one.
+/// `wheatd traits`: every labelled head of `g` measured, with the views it was seen in from the
+/// segmentation report when there is one. With [`HeadCloud::Hull`] each head is measured on the
+/// surface of its visual hull in `cameras` ([`wheat3dgs_segment3d::hull`]; the training views),
+/// a head without one is kept with no traits; the other clouds are
+/// [`batch::measure_gaussian_heads`]'s and do not read `cameras`.
+#[allow(clippy::too_many_arguments)]
 pub fn measure_heads(
     g: &wheat3dgs_splat::Gaussians,
     labels: &[u32],
     model: &Path,
     seg: Option<&SegmentationReport>,
     cloud: HeadCloud,
+    cameras: &[wheat3dgs_splat::camera::SplatCamera],
     params: &TraitParams,
     plot: Option<&wheat3dgs_core::store::plot::PlotInfo>,
     seed: u64,
 ) -> Result<Vec<batch::MeasuredHead>, PipelineError> {
-    let mut measured: Vec<batch::MeasuredHead> =
+    let mut measured: Vec<batch::MeasuredHead> = if cloud == HeadCloud::Hull {
+        if cameras.len() < wheat3dgs_segment3d::hull::MIN_VIEWS {
+            return Err(PipelineError::Options(format!(
+                "head cloud hull needs at least {} cameras, found {}",
+                wheat3dgs_segment3d::hull::MIN_VIEWS,
+                cameras.len()
+            )));
+        }
+        let opts = wheat3dgs_splat::render::RenderOptions::default();
+        let views = wheat3dgs_segment3d::hull::hull_views(g, cameras, &opts)?;
+        let hulls = wheat3dgs_segment3d::hull::carve_heads(g, labels, &views, &opts)?;
+        let clouds: Vec<(u32, Vec<[f64; 3]>)> =
+            hulls.into_iter().map(|(id, h)| (id, h.map(|h| h.surface).unwrap_or_default())).collect();
+        let params = TraitParams {
+            view_axis: Some(wheat3dgs_segment3d::hull::mean_view_axis(cameras)),
+            ..params.clone()
+        };
+        batch::measure_clouds(&clouds, &params, plot, seed, model)?
+    } else {
         batch::measure_gaussian_heads(g, labels, cloud, params, plot, seed, model)?
             .into_iter()
             .map(|(m, _)| m)
-            .collect();
+            .collect()
+    };
     if let Some(seg) = seg {
         for m in &mut measured {
             if let Some(h) = seg.heads.iter().find(|h| h.id == m.record.id) {
@@ -261,6 +285,19 @@ pub fn measure_heads(
         }
     }
     Ok(measured)
+}
+
+/// The cameras of a dataset's training views (the held-out cameras 11 and 12 excluded), as the
+/// hull head cloud reads them.
+pub fn training_cameras(ds: &Dataset) -> Result<Vec<wheat3dgs_splat::camera::SplatCamera>, PipelineError> {
+    ds.views
+        .iter()
+        .filter(|v| !v.is_held_out())
+        .map(|v| {
+            wheat3dgs_splat::camera::SplatCamera::from_view(v)
+                .map_err(|err| PipelineError::Segment(SegmentError::Camera { view: v.name.clone(), err }))
+        })
+        .collect()
 }
 
 /// `detect.json`: what the detect stage did, read back by the evaluation.
@@ -557,12 +594,15 @@ impl Run<'_> {
             .map_err(|e| PhenotypeError::File { path: model.clone(), message: e.to_string() })?;
         let labels = ply.instances.map(|i| i.labels).unwrap_or_else(|| vec![0; ply.gaussians.len()]);
         let seg: SegmentationReport = read_json(self.out.join("segmentation.json"))?;
+        let cameras =
+            if self.opts.head_cloud == HeadCloud::Hull { training_cameras(&self.ds)? } else { Vec::new() };
         let measured = measure_heads(
             &ply.gaussians,
             &labels,
             &model,
             Some(&seg),
             self.opts.head_cloud,
+            &cameras,
             &self.opts.traits,
             plot,
             self.opts.seed,

@@ -467,6 +467,43 @@ pub fn render_instance_labels(
     out
 }
 
+/// Kernel S4: the median depth image (`W * H`, row-major) of the view: at each pixel, the
+/// camera-space depth `depth[id]` of the Gaussian whose contribution takes the accumulated
+/// opacity `Σ αᵢ Tᵢ` to 0.5 or more, `+∞` where it stays below (nothing opaque there).
+/// `depth[id]` is indexed by the model's Gaussian id. Parallel over rows of tiles.
+pub fn render_median_depth(vb: &ViewBuffers, depth: &[f32], opts: &RenderOptions) -> Vec<f32> {
+    let grid = vb.grid;
+    let w = grid.width as usize;
+    let rows = TILE as usize * w;
+    let mut out = vec![f32::INFINITY; w * grid.height as usize];
+    out.par_chunks_mut(rows).enumerate().for_each(|(ty, chunk)| {
+        for tx in 0..grid.tiles_x {
+            let t = ty as u32 * grid.tiles_x + tx;
+            if vb.range(t as usize).is_empty() {
+                continue;
+            }
+            let batch = gather(vb, t as usize, opts.alpha_min);
+            let (x0, x1, y0, y1) = grid.tile_pixels(t);
+            for py in y0..y1 {
+                for px in x0..x1 {
+                    let mut acc = 0.0f32;
+                    let mut d = f32::INFINITY;
+                    composite(&batch, px, py, opts, |j, wgt| {
+                        if acc < 0.5 {
+                            acc += wgt;
+                            if acc >= 0.5 {
+                                d = depth[batch[j].id as usize];
+                            }
+                        }
+                    });
+                    chunk[(py as usize - ty * TILE as usize) * w + px as usize] = d;
+                }
+            }
+        }
+    });
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

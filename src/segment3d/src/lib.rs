@@ -57,6 +57,7 @@
 
 pub mod associate;
 pub mod eval;
+pub mod hull;
 pub mod kernels;
 pub mod lift;
 pub mod masks;
