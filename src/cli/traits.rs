@@ -68,15 +68,10 @@ fn traits(
                 heads_dir.display()
             );
         };
-        let cameras = match (&dataset, head_cloud) {
-            (Some(d), _) => {
-                wheat3dgs::pipeline::training_cameras(&wheat3dgs::store::dataset::Dataset::open(d)?)?
-            }
-            (None, wheat3dgs::phenotype::HeadCloud::Hull) => {
-                return Err(usage("--head-cloud hull needs --dataset (the cameras the hull is carved in)"))
-            }
-            (None, _) => Vec::new(),
-        };
+        if dataset.is_none() && head_cloud == wheat3dgs::phenotype::HeadCloud::Hull {
+            return Err(usage("--head-cloud hull needs --dataset (the cameras the hull is carved in)"));
+        }
+        let ds = dataset.as_deref().map(wheat3dgs::store::dataset::Dataset::open).transpose()?;
         let seg_path = heads_dir.with_file_name("segmentation.json");
         let seg: Option<wheat3dgs::segment3d::SegmentationReport> =
             if seg_path.is_file() { Some(wheat3dgs::store::atomic::read_json(&seg_path)?) } else { None };
@@ -86,7 +81,7 @@ fn traits(
             heads_dir,
             seg.as_ref(),
             head_cloud,
-            &cameras,
+            ds.as_ref(),
             &params,
             plot.as_ref(),
             seed,

@@ -24,7 +24,6 @@ use wheat3dgs_core::store::heads::{write_heads_csv, HeadRecord};
 use wheat3dgs_core::store::StoreError;
 use wheat3dgs_phenotype::agreement::{match_heads, MatchBy, Metrics};
 use wheat3dgs_phenotype::stats::median;
-use wheat3dgs_phenotype::HeadCloud;
 use wheat3dgs_phenotype::{batch, Trait, TraitMethod, TraitParams};
 use wheat3dgs_segment3d::{MaskSource, SegmentationReport};
 use wheat3dgs_splat::model::{inverse_sigmoid, Gaussian, Gaussians};
@@ -194,8 +193,6 @@ pub fn budget(dataset: &Path, out: &Path, opts: &BudgetOptions) -> Result<Budget
     }
     let plot = ds.plot.as_ref();
     let seed = opts.process.seed;
-    let cameras =
-        if opts.process.head_cloud == HeadCloud::Hull { super::training_cameras(&ds)? } else { Vec::new() };
     let mut seg_params = opts.process.segment;
     seg_params.masks = MaskSource::GroundTruth;
 
@@ -240,7 +237,7 @@ pub fn budget(dataset: &Path, out: &Path, opts: &BudgetOptions) -> Result<Budget
                 &path,
                 Some(&report),
                 opts.process.head_cloud,
-                &cameras,
+                Some(&ds),
                 &params_for(m),
                 plot,
                 seed,
@@ -264,7 +261,7 @@ pub fn budget(dataset: &Path, out: &Path, opts: &BudgetOptions) -> Result<Budget
             &labelled,
             seg.as_ref(),
             opts.process.head_cloud,
-            &cameras,
+            Some(&ds),
             &params_for(m),
             plot,
             seed,

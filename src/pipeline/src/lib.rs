@@ -238,9 +238,9 @@ pub fn backend_kind(b: SplatBackend) -> Result<BackendKind, TrainError> {
 /// The traits stage on a segmented model, the one implementation behind `wheatd process` and
 /// `wheatd traits`: every labelled head of `g` measured, with the views it was seen in from the
 /// segmentation report when there is one. With [`HeadCloud::Hull`] each head is measured on the
-/// surface of its visual hull in `cameras` ([`wheat3dgs_segment3d::hull`]; the training views),
-/// a head without one is kept with no traits; the other clouds are
-/// [`batch::measure_gaussian_heads`]'s and do not read `cameras`.
+/// surface of its visual hull in the training cameras of `ds` ([`wheat3dgs_segment3d::hull`],
+/// [`training_cameras`]), a head without one is kept with no traits; the other clouds are
+/// [`batch::measure_gaussian_heads`]'s and do not read `ds`.
 #[allow(clippy::too_many_arguments)]
 pub fn measure_heads(
     g: &wheat3dgs_splat::Gaussians,
@@ -248,12 +248,16 @@ pub fn measure_heads(
     model: &Path,
     seg: Option<&SegmentationReport>,
     cloud: HeadCloud,
-    cameras: &[wheat3dgs_splat::camera::SplatCamera],
+    ds: Option<&Dataset>,
     params: &TraitParams,
     plot: Option<&wheat3dgs_core::store::plot::PlotInfo>,
     seed: u64,
 ) -> Result<Vec<batch::MeasuredHead>, PipelineError> {
     let mut measured: Vec<batch::MeasuredHead> = if cloud == HeadCloud::Hull {
+        let ds = ds.ok_or_else(|| {
+            PipelineError::Options("head cloud hull needs the dataset (the cameras it is carved in)".into())
+        })?;
+        let cameras = &training_cameras(ds)?;
         if cameras.len() < wheat3dgs_segment3d::hull::MIN_VIEWS {
             return Err(PipelineError::Options(format!(
                 "head cloud hull needs at least {} cameras, found {}",
@@ -594,15 +598,13 @@ impl Run<'_> {
             .map_err(|e| PhenotypeError::File { path: model.clone(), message: e.to_string() })?;
         let labels = ply.instances.map(|i| i.labels).unwrap_or_else(|| vec![0; ply.gaussians.len()]);
         let seg: SegmentationReport = read_json(self.out.join("segmentation.json"))?;
-        let cameras =
-            if self.opts.head_cloud == HeadCloud::Hull { training_cameras(&self.ds)? } else { Vec::new() };
         let measured = measure_heads(
             &ply.gaussians,
             &labels,
             &model,
             Some(&seg),
             self.opts.head_cloud,
-            &cameras,
+            Some(&self.ds),
             &self.opts.traits,
             plot,
             self.opts.seed,

@@ -98,7 +98,6 @@ impl HullView {
 /// The instance's opacity in one view over the pixel rectangle `x0, y0, w, h`.
 struct Footprint<'a> {
     view: &'a HullView,
-    cam: SplatCamera,
     x0: i64,
     y0: i64,
     w: i64,
@@ -121,13 +120,14 @@ impl Footprint<'_> {
     /// when `p` is behind the camera or projects outside the image (the view says nothing
     /// about it).
     fn sample(&self, p: [f32; 3], near: f32) -> Option<f32> {
-        let c = self.cam.world_to_cam(p);
+        let cam = &self.view.camera;
+        let c = cam.world_to_cam(p);
         if c[2] <= near {
             return None;
         }
-        let u = self.cam.fx * c[0] / c[2] + self.cam.cx;
-        let v = self.cam.fy * c[1] / c[2] + self.cam.cy;
-        if !(u >= 0.0 && v >= 0.0 && u < self.cam.width as f32 && v < self.cam.height as f32) {
+        let u = cam.fx * c[0] / c[2] + cam.cx;
+        let v = cam.fy * c[1] / c[2] + cam.cy;
+        if !(u >= 0.0 && v >= 0.0 && u < cam.width as f32 && v < cam.height as f32) {
             return None;
         }
         if c[2] < self.view.nearest_depth(u, v) {
@@ -165,7 +165,6 @@ pub fn carve_head(
         let (x0, y0, w, h) = rect.pixels(&vb.grid);
         views.push(Footprint {
             view,
-            cam: *cam,
             x0: i64::from(x0),
             y0: i64::from(y0),
             w: i64::from(w),
