@@ -65,11 +65,11 @@ fn a_simulated_night_publishes_a_retained_summary() {
 #[test]
 fn a_small_night_measures_plausible_traits_in_every_row() {
     // The `small` plot (480x363 views, 120 heads, 20 per row) with 300 head-weighted training
-    // steps and detected masks: heads are found and measured on splat samples
-    // (`pipeline.head_cloud = auto`). Measured with `wheatd process` (release, seed 1, the same
-    // pipeline settings): 7 heads measured, length/width MAPE 27 %/30 % on the 5 matched to
-    // ground truth. Asserted: at least 3 heads, and traits of simulated wheat in every row that
-    // has any.
+    // steps and detected masks: heads are found and measured on their hulls (`pipeline.head_cloud
+    // = hull`, the default). Measured with `wheatd process` (release, seed 1, the same pipeline
+    // settings): 14 heads measured, 5 matched to ground truth (a 300-step model is blurred and
+    // its instances are fragments: row means of length 3.3-7.9 cm). Asserted: at least 3 heads,
+    // and traits of simulated wheat in every row that has any.
     const MIN_HEADS: u64 = 3;
     let broker = Broker::start();
     let dir = tempfile::tempdir().unwrap();

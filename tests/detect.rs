@@ -465,8 +465,8 @@ fn cli_classical_detect_is_deterministic_and_scored() {
 /// The classical detector on the `small` preset (seed 3, not one of the datasets its built-in
 /// model was fitted on: `small` seeds 0 and 2, `plot` seed 0), all 36 views, against `gt/masks`:
 /// heads at least half visible must be found with mask IoU >= 0.5; predictions on less visible
-/// heads are ignored. Measured at this commit: precision 0.787, recall 0.451, mean IoU 0.707 (tp
-/// 1737, fp 469, fn 2115); the colour-threshold detector before the pixel and region forests:
+/// heads are ignored. Measured at this commit: precision 0.787, recall 0.451, mean IoU 0.682 (tp
+/// 1737, fp 469, fn 2115; 0.707 before masks grew to the tips); the colour-threshold detector before the pixel and region forests:
 /// precision 0.700, recall 0.212. The thresholds below leave room for small changes of the
 /// simulator (0.05 precision, 0.03 recall, 0.05 IoU), not for a worse detector.
 #[test]

@@ -447,11 +447,64 @@ fn end_to_end_on_small_with_ground_truth_masks() {
     let ds = Dataset::open(sim_dataset(Preset::Small)).unwrap();
     let g = standin_model(&ds, 8);
     let tmp = tempfile::tempdir().unwrap();
-    let (_, r, _) = segment_and_score(&ds, &g, MaskSource::GroundTruth, &tmp.path().join("result"));
+    let (seg, r, _) = segment_and_score(&ds, &g, MaskSource::GroundTruth, &tmp.path().join("result"));
     assert!(r.instances.precision >= 0.95 && r.instances.recall >= 0.95, "{:?}", r.instances);
     assert!(r.pixel.f1 >= 0.8, "{:?}", r.pixel);
     assert!(r.heads.recall >= 0.98, "{:?}", r.heads);
     assert!(r.heads.split <= 3 && r.heads.merged <= 2, "{:?}", r.heads);
+    hull_heads_are_resolved_and_true_to_size(&ds, &g, &seg.labels);
+}
+
+/// The `hull` head cloud (the pipeline's default) on `small`'s lifted stand-in heads: at 480
+/// px a head is 3-5 px across, enough for its hull to be resolved (guards `hull::MIN_WIDTH_PX`
+/// against falling back where the hull measures), and the extent method on the hulls reads
+/// them near size. The stand-in's 8 slices per head are coarse Gaussians that spill past the
+/// head's outline, so its hulls read wide; a trained model's are the README's budget table.
+///
+/// Measured (seed 1): 120 of 120 heads on hulls, all matched; median bias / MAPE length
+/// -7.9 / 11.7 %, width +15.8 / 19.8 %, volume +15.5 / 26.4 %. Asserted: >= 90 % of the heads
+/// on a hull; |median bias| of length, width and volume below 15, 25 and 30 % (a collapsed
+/// hull, as on `tiny` without the resolution guard, reads width -58 %, volume -98 %).
+fn hull_heads_are_resolved_and_true_to_size(ds: &Dataset, g: &Gaussians, labels: &[u32]) {
+    use wheat3dgs::phenotype::agreement::MatchBy;
+    use wheat3dgs::phenotype::{Trait, TraitMethod, TraitParams};
+    let t = Instant::now();
+    let params = TraitParams::default();
+    let model = Path::new("standin.ply");
+    let clouds = wheat3dgs::pipeline::head_clouds(
+        g,
+        labels,
+        model,
+        wheat3dgs::phenotype::HeadCloud::Hull,
+        Some(ds),
+        &params,
+        0,
+    )
+    .unwrap();
+    let (hulls, fallback) = (clouds.hulls.len(), clouds.gaussians.len());
+    let est: Vec<_> =
+        clouds.measure(&params, ds.plot.as_ref(), 0, None).unwrap().into_iter().map(|m| m.record).collect();
+    let gt = wheat3dgs::store::heads::read_heads_csv(ds.root.join("gt/heads.csv")).unwrap();
+    let s =
+        wheat3dgs::pipeline::budget::score("b", TraitMethod::Extent, &gt, &est, MatchBy::Centre, None, 0.0)
+            .unwrap();
+    let bias = |t: Trait| s.traits.iter().find(|x| x.trait_ == t).and_then(|x| x.median_bias_pct).unwrap();
+    let mape = |t: Trait| s.traits.iter().find(|x| x.trait_ == t).and_then(|x| x.mape).unwrap();
+    eprintln!(
+        "hull: {hulls} heads on hulls, {fallback} on Gaussians, in {:.1} s; matched {}; bias/MAPE L {:.1}/{:.1} W {:.1}/{:.1} V {:.1}/{:.1}",
+        t.elapsed().as_secs_f64(),
+        s.matched,
+        bias(Trait::Length),
+        mape(Trait::Length),
+        bias(Trait::Width),
+        mape(Trait::Width),
+        bias(Trait::Volume),
+        mape(Trait::Volume)
+    );
+    assert!(hulls as f64 >= 0.9 * (hulls + fallback) as f64, "{hulls} hulls, {fallback} fallbacks");
+    assert!(bias(Trait::Length).abs() < 15.0, "{s:?}");
+    assert!(bias(Trait::Width).abs() < 25.0, "{s:?}");
+    assert!(bias(Trait::Volume).abs() < 30.0, "{s:?}");
 }
 
 /// End to end on `small` with the stand-in model and the masks of the classical detector

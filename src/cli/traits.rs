@@ -13,9 +13,9 @@ pub struct Args {
     /// For a `gaussians.ply`: each head's cloud is its Gaussian centres (`centres`, the
     /// reference), points drawn from its splats (`splats`), `auto` (centres when there are
     /// enough for the clustering) or the surface of its visual hull in the training views
-    /// (`hull`, needs `--dataset`).
-    #[arg(long, value_enum, default_value_t = wheat3dgs::phenotype::HeadCloud::Auto)]
-    pub head_cloud: wheat3dgs::phenotype::HeadCloud,
+    /// (`hull`, needs `--dataset`). Default: `hull` with `--dataset`, else `auto`.
+    #[arg(long, value_enum)]
+    pub head_cloud: Option<wheat3dgs::phenotype::HeadCloud>,
     /// The dataset whose training cameras the `hull` cloud is carved in (needed by it only).
     #[arg(long)]
     pub dataset: Option<PathBuf>,
@@ -32,13 +32,18 @@ pub struct Args {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Trait method: reference (the paper's code) or extent (tip to tip, widest cross-section,
-    /// sum of slice ellipses).
-    #[arg(long, value_enum, default_value_t = wheat3dgs::phenotype::TraitMethod::Reference)]
+    /// sum of slice ellipses; the default).
+    #[arg(long, value_enum, default_value_t = wheat3dgs::phenotype::TraitMethod::Extent)]
     pub method: wheat3dgs::phenotype::TraitMethod,
 }
 
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let Args { heads_dir, head_cloud, dataset, out, plot, rows, seed, method } = args;
+    let head_cloud = head_cloud.unwrap_or(if dataset.is_some() {
+        wheat3dgs::phenotype::HeadCloud::Hull
+    } else {
+        wheat3dgs::phenotype::HeadCloud::Auto
+    });
     traits(&heads_dir, head_cloud, dataset, &out, plot, rows, seed, method)
 }
 

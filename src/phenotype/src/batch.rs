@@ -169,21 +169,25 @@ pub fn measure_clouds(
         .collect()
 }
 
-/// Measures every labelled head of a segmented model: head `id` is the Gaussians whose label is
+/// Each labelled head's cloud in a segmented model: head `id` is the Gaussians whose label is
 /// `id` (labels as in `gaussians.ply`'s `instance`, 0 = none), its cloud chosen by `cloud`
-/// ([`HeadCloud`]: centres, or `params.subsample_max_points` samples drawn from the splats).
-/// Returns the measurements in id order, each with the cloud it was measured on, and `source`
-/// set to `model` for every head.
-pub fn measure_gaussian_heads(
+/// ([`HeadCloud`]: centres, or `params.subsample_max_points` samples drawn from the splats,
+/// seeded per head). In id order. [`HeadCloud::Hull`] is refused: it is carved in the
+/// dataset's cameras (`pipeline::measure_heads`), which a model alone does not have.
+pub fn gaussian_head_clouds(
     g: &Gaussians,
     labels: &[u32],
     cloud: HeadCloud,
     params: &TraitParams,
-    plot: Option<&PlotInfo>,
     seed: u64,
     model: &Path,
-) -> Result<Vec<(MeasuredHead, Vec<[f64; 3]>)>> {
-    params.check()?;
+) -> Result<Vec<(u32, Vec<[f64; 3]>)>> {
+    if cloud == HeadCloud::Hull {
+        return Err(PhenotypeError::InvalidParam {
+            key: "head_cloud".into(),
+            message: "hull is carved in the dataset's cameras; measure it with the dataset".into(),
+        });
+    }
     if labels.len() != g.len() {
         return Err(PhenotypeError::File {
             path: model.to_path_buf(),
@@ -201,33 +205,41 @@ pub fn measure_gaussian_heads(
         }
     }
     let members: Vec<(u32, Vec<usize>)> = members.into_iter().collect();
-    members
+    Ok(members
         .par_iter()
         .map(|(id, idx)| {
-            let hs = head_seed(seed, *id);
             let pts = if cloud.uses_splats(idx.len(), params.hdbscan_min_cluster_size) {
                 splats::sample_splats(
                     g,
                     idx,
                     params.subsample_max_points,
                     splats::TRUNCATE_SIGMA,
-                    hs ^ 0x5EED,
+                    head_seed(seed, *id) ^ 0x5EED,
                 )
             } else {
                 splats::centres(g, idx)
             };
-            let m = measure_head(&pts, params, hs).map_err(|e| PhenotypeError::File {
-                path: model.to_path_buf(),
-                message: format!("head {id}: {e}"),
-            })?;
-            let head = MeasuredHead {
-                record: head_record(*id, &m, plot),
-                measurement: m,
-                source: model.to_path_buf(),
-            };
-            Ok((head, pts))
+            (*id, pts)
         })
-        .collect()
+        .collect())
+}
+
+/// Measures every labelled head of a segmented model on its [`gaussian_head_clouds`] cloud.
+/// Returns the measurements in id order, each with the cloud it was measured on, and `source`
+/// set to `model` for every head.
+pub fn measure_gaussian_heads(
+    g: &Gaussians,
+    labels: &[u32],
+    cloud: HeadCloud,
+    params: &TraitParams,
+    plot: Option<&PlotInfo>,
+    seed: u64,
+    model: &Path,
+) -> Result<Vec<(MeasuredHead, Vec<[f64; 3]>)>> {
+    params.check()?;
+    let clouds = gaussian_head_clouds(g, labels, cloud, params, seed, model)?;
+    let measured = measure_clouds(&clouds, params, plot, seed, model)?;
+    Ok(measured.into_iter().zip(clouds.into_iter().map(|(_, pts)| pts)).collect())
 }
 
 #[cfg(test)]
@@ -284,7 +296,7 @@ mod tests {
         // +0.6 %, +11 %; the hull of splat samples is a little larger than the surface's).
         let mut rng = shapes::rng(11);
         let surface = shapes::ellipsoid_surface(&mut rng, 6000, [0.045, 0.008, 0.006], [0.3, 0.4, 0.8]);
-        let truth = measure_head(&surface, &TraitParams::default(), 1).unwrap().traits.unwrap();
+        let truth = measure_head(&surface, &TraitParams::reference(), 1).unwrap().traits.unwrap();
         let mut g = wheat3dgs_splat::Gaussians::default();
         splat_model_of(&surface, 40, &mut g);
         let head_n = g.len();
@@ -292,7 +304,7 @@ mod tests {
         let ground = shapes::ellipsoid_surface(&mut rng, 2000, [0.2, 0.2, 0.001], [0.3, 0.4, 0.0]);
         splat_model_of(&ground, 30, &mut g);
         let labels: Vec<u32> = (0..g.len()).map(|i| if i < head_n { 7 } else { 0 }).collect();
-        let params = TraitParams::default();
+        let params = TraitParams::reference();
         let model = Path::new("gaussians.ply");
         let centres =
             measure_gaussian_heads(&g, &labels, HeadCloud::Centres, &params, None, 5, model).unwrap();
@@ -321,6 +333,9 @@ mod tests {
             err.to_string().contains("gaussians.ply") && err.to_string().contains("one instance label"),
             "{err}"
         );
+        // The hull needs cameras a model alone does not have: refused, not silently `auto`.
+        let err = measure_gaussian_heads(&g, &labels, HeadCloud::Hull, &params, None, 5, model).unwrap_err();
+        assert!(err.to_string().contains("head_cloud") && err.to_string().contains("dataset"), "{err}");
     }
 
     #[test]
@@ -346,7 +361,7 @@ mod tests {
                 RowInfo { index: 2, genotype: "B".into(), x_range: [0.3, 0.6] },
             ],
         };
-        let out = measure_folder(dir.path(), &TraitParams::default(), Some(&plot), 9).unwrap();
+        let out = measure_folder(dir.path(), &TraitParams::reference(), Some(&plot), 9).unwrap();
         let ids: Vec<u32> = out.iter().map(|h| h.record.id).collect();
         assert_eq!(ids, [2, 3, 10]);
         let r2 = &out[0].record;
@@ -361,7 +376,7 @@ mod tests {
         assert_eq!((out[2].record.row, out[2].record.genotype.as_str()), (2, "B"));
         assert!(out[2].reason().is_none());
         // Same seed, same bytes of heads.csv.
-        let again = measure_folder(dir.path(), &TraitParams::default(), Some(&plot), 9).unwrap();
+        let again = measure_folder(dir.path(), &TraitParams::reference(), Some(&plot), 9).unwrap();
         assert_eq!(again, out);
     }
 
@@ -369,7 +384,7 @@ mod tests {
     fn bad_folders_and_files_are_errors_naming_them() {
         let dir = tempfile::tempdir().unwrap();
         std::fs::write(dir.path().join("head7.ply"), "x").unwrap();
-        let err = measure_folder(dir.path(), &TraitParams::default(), None, 0).unwrap_err().to_string();
+        let err = measure_folder(dir.path(), &TraitParams::reference(), None, 0).unwrap_err().to_string();
         assert!(err.contains("head7.ply") && err.contains("integer id"), "{err}");
 
         let dir = tempfile::tempdir().unwrap();
@@ -380,10 +395,10 @@ mod tests {
 
         let dir = tempfile::tempdir().unwrap();
         std::fs::write(dir.path().join("1.txt"), "0 0 0\n1 nan 0\n0 1 0\n1 1 1\n").unwrap();
-        let err = measure_folder(dir.path(), &TraitParams::default(), None, 0).unwrap_err().to_string();
+        let err = measure_folder(dir.path(), &TraitParams::reference(), None, 0).unwrap_err().to_string();
         assert!(err.contains("1.txt") && err.contains("not finite"), "{err}");
 
-        let err = measure_folder(&dir.path().join("missing"), &TraitParams::default(), None, 0)
+        let err = measure_folder(&dir.path().join("missing"), &TraitParams::reference(), None, 0)
             .unwrap_err()
             .to_string();
         assert!(err.contains("missing") && err.contains("cannot read folder"), "{err}");

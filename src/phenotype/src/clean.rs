@@ -205,7 +205,7 @@ mod tests {
         let leaf = shapes::ellipsoid_surface(&mut rng, 400, [0.01, 0.01, 0.002], [0.0, 0.06, 0.5]);
         let noise = shapes::uniform_box(&mut rng, 300, [0.06, 0.06, 0.06], [0.0, 0.0, 0.5]);
         let all: Vec<[f64; 3]> = head.iter().chain(&leaf).chain(&noise).copied().collect();
-        let labels = hdbscan_labels(&all, &TraitParams::default());
+        let labels = hdbscan_labels(&all, &TraitParams::reference());
         let (idx, n_clusters, _) = largest_cluster(&labels);
         let idx = idx.unwrap();
         assert_eq!(n_clusters, 2, "head and leaf");
@@ -262,7 +262,7 @@ mod tests {
         let mut rng = shapes::rng(9);
         let mut pts = shapes::ellipsoid_surface(&mut rng, 6000, [0.04, 0.005, 0.004], [0.0; 3]);
         pts.extend(shapes::uniform_box(&mut rng, 200, [0.1, 0.1, 0.1], [0.0; 3]));
-        let (out, st) = clean(&pts, &TraitParams::default(), 1);
+        let (out, st) = clean(&pts, &TraitParams::reference(), 1);
         let out = out.unwrap();
         assert_eq!(st.n_input, 6200);
         assert_eq!(st.n_subsampled, 5000);
@@ -274,6 +274,6 @@ mod tests {
         // Most box-noise points fall outside the head cluster (uniform in a 10 cm box).
         assert!(st.n_noise + st.n_sor_removed >= 100, "{st:?}");
         // Deterministic for a seed.
-        assert_eq!(clean(&pts, &TraitParams::default(), 1).0.unwrap(), out);
+        assert_eq!(clean(&pts, &TraitParams::reference(), 1).0.unwrap(), out);
     }
 }

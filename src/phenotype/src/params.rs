@@ -1,8 +1,10 @@
 //! [`TraitParams`]: the parameters of head-cloud cleaning and trait extraction.
 //!
 //! Defaults are those of the paper's public reference code (`wheatheadsmorphology`,
-//! `config.yaml`), see `reference-notes.md` "Trait extraction". Where this implementation
-//! interprets a reference parameter, the field documentation says how.
+//! `config.yaml`), see `reference-notes.md` "Trait extraction", except the trait method:
+//! `extent` by default, the paper's `reference` method with [`TraitParams::reference`] or
+//! `method = "reference"`. Where this implementation interprets a reference parameter, the
+//! field documentation says how.
 
 use serde::{Deserialize, Serialize};
 use wheat3dgs_core::ConfigIssue;
@@ -51,7 +53,9 @@ pub struct TraitParams {
     /// How length, width and volume are read from the cleaned cloud: `reference` (the
     /// paper's code: percentile-trimmed 2D curve, 2 x P99 |PC3|, convex hull) or `extent`
     /// (tip-to-tip 3D central curve, widest cross-section, sum of slice ellipses; see
-    /// [`extent`](super::extent)). Reference: `reference`.
+    /// [`extent`](super::extent)). Default `extent` (on the simulator's exact surfaces it
+    /// reaches both tips: length MAPE ~1 % where the reference's trimmed curve is ~9 % short);
+    /// the paper's code: `reference`.
     pub method: TraitMethod,
     /// The cameras' mean viewing direction (world, unit), set by the pipeline for clouds whose
     /// extent along it is not observed (the `hull` head cloud): the `extent` method then reads
@@ -66,9 +70,9 @@ pub struct TraitParams {
 #[serde(rename_all = "lowercase")]
 pub enum TraitMethod {
     /// The paper's public code.
-    #[default]
     Reference,
-    /// Whole extent along a 3D central curve ([`extent`](super::extent)).
+    /// Whole extent along a 3D central curve ([`extent`](super::extent)); the default.
+    #[default]
     Extent,
 }
 
@@ -96,13 +100,18 @@ impl Default for TraitParams {
             spline_samples: 1000,
             length_percentiles: [0.5, 99.5],
             width_percentile: 99.0,
-            method: TraitMethod::Reference,
+            method: TraitMethod::default(),
             view_axis: None,
         }
     }
 }
 
 impl TraitParams {
+    /// The paper's reference code entire: its parameters and its trait method.
+    pub fn reference() -> Self {
+        TraitParams { method: TraitMethod::Reference, ..TraitParams::default() }
+    }
+
     /// Every problem, key paths relative to this struct; empty when valid.
     pub fn validate(&self) -> Vec<ConfigIssue> {
         let mut issues = Vec::new();
@@ -171,8 +180,10 @@ mod tests {
         assert_eq!((p.spline_s, p.spline_samples), (1.0, 1000));
         assert_eq!(p.length_percentiles, [0.5, 99.5]);
         assert_eq!(p.width_percentile, 99.0);
+        assert_eq!(p.method, TraitMethod::Extent);
         assert!(p.validate().is_empty());
         p.check().unwrap();
+        assert_eq!(TraitParams::reference(), TraitParams { method: TraitMethod::Reference, ..p });
     }
 
     #[test]

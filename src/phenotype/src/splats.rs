@@ -38,12 +38,13 @@ pub enum HeadCloud {
     /// Points drawn from the Gaussians (see the module documentation).
     Splats,
     /// Centres when the head has at least `4 × hdbscan_min_cluster_size` Gaussians, else splats.
-    #[default]
     Auto,
     /// The surface of the solid carved from the instance's own rendered silhouettes in every
     /// training view (`segment3d::hull`); needs the dataset's cameras, so it is built by the
     /// pipeline, not here ([`measure_gaussian_heads`](crate::batch::measure_gaussian_heads)
-    /// treats it as `auto`).
+    /// refuses it). A head the hull cannot measure (seen in too few views, or narrower than
+    /// `segment3d::hull::MIN_WIDTH_PX` in its images) is measured as `auto`. The default.
+    #[default]
     Hull,
 }
 

@@ -310,7 +310,7 @@ mod tests {
     use std::f64::consts::PI;
 
     fn no_clean() -> TraitParams {
-        TraitParams { hdbscan_enabled: false, sor_k: usize::MAX - 1, ..TraitParams::default() }
+        TraitParams { hdbscan_enabled: false, sor_k: usize::MAX - 1, ..TraitParams::reference() }
     }
 
     #[test]
@@ -350,7 +350,7 @@ mod tests {
         // The full chain: SOR (k = 200) sees one-sided neighbourhoods at the tips and trims
         // some of them, as the reference does: the length drops by at most 2.5 %, width and
         // volume by at most 1 %.
-        let m = measure_head(&pts, &TraitParams::default(), 0).unwrap();
+        let m = measure_head(&pts, &TraitParams::reference(), 0).unwrap();
         let f = m.traits.unwrap_or_else(|| panic!("degenerate: {:?}", m.degenerate));
         assert!(f.length_m <= t.length_m && f.length_m > 0.975 * t.length_m, "length {}", f.length_m);
         assert!((f.width_m - t.width_m).abs() < 0.01 * t.width_m, "width {}", f.width_m);
@@ -395,7 +395,7 @@ mod tests {
 
         // The full chain: SOR trims the pointed tips (one-sided, thin neighbourhoods), which
         // shortens the length by up to 8 % more -- a property of the reference method.
-        let m = measure_head(&pts, &TraitParams::default(), 0).unwrap();
+        let m = measure_head(&pts, &TraitParams::reference(), 0).unwrap();
         let f = m.traits.unwrap_or_else(|| panic!("degenerate: {:?}", m.degenerate));
         assert!(
             f.length_m <= t.length_m && f.length_m > 0.92 * t.length_m,
@@ -413,7 +413,7 @@ mod tests {
         let mut head = shapes::ellipsoid_surface(&mut rng, 4600, [a, b, c], [0.0; 3]);
         shapes::jitter(&mut rng, &mut head, 0.0003);
         // The same head without clutter, through the same chain (SOR trims the same tips).
-        let clean_t = measure_head(&head, &TraitParams::default(), 3).unwrap().traits.unwrap();
+        let clean_t = measure_head(&head, &TraitParams::reference(), 3).unwrap().traits.unwrap();
         // 300 points of uniform clutter in a 16 cm box and 100 far outliers 10-20 cm away.
         let clutter = shapes::uniform_box(&mut rng, 300, [0.08, 0.08, 0.08], [0.0; 3]);
         let far = shapes::shell(&mut rng, 100, 0.1, 0.2);
@@ -425,7 +425,7 @@ mod tests {
         assert!(dirty.volume_m3 > 10.0 * clean_t.volume_m3);
 
         // 5000 points: no subsampling, so cleaned points are exact copies of input points.
-        let (cleaned, st) = clean(&pts, &TraitParams::default(), 3);
+        let (cleaned, st) = clean(&pts, &TraitParams::reference(), 3);
         let cleaned = cleaned.unwrap();
         let survivors = cleaned.iter().filter(|p| planted.contains(p)).count();
         let head_removed = head.len() - cleaned.iter().filter(|p| head.contains(p)).count();
@@ -434,7 +434,7 @@ mod tests {
         assert!(head_removed <= 138, "{head_removed} of 4600 head points removed (3 % allowed)");
         assert!(st.n_subsampled - st.n_final >= 397, "{st:?}");
 
-        let m = measure_head(&pts, &TraitParams::default(), 3).unwrap();
+        let m = measure_head(&pts, &TraitParams::reference(), 3).unwrap();
         let t = m.traits.unwrap();
         assert_eq!(m.n_points, cleaned.len());
         for (got, want, what) in [
@@ -448,7 +448,7 @@ mod tests {
 
     #[test]
     fn degenerate_inputs_give_reasons_not_panics() {
-        let p = TraitParams::default();
+        let p = TraitParams::reference();
         let three = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]];
         let m = measure_head(&three, &p, 0).unwrap();
         assert!(m.traits.is_none());
@@ -486,7 +486,7 @@ mod tests {
         // none when they are 5 cm apart on average.
         let mut rng = shapes::rng(21);
         let pts = shapes::uniform_box(&mut rng, 200, [0.5, 0.5, 0.5], [0.0; 3]);
-        let m = measure_head(&pts, &TraitParams::default(), 0).unwrap();
+        let m = measure_head(&pts, &TraitParams::reference(), 0).unwrap();
         assert!(matches!(m.degenerate, Some(Degenerate::AllNoise { n: 200 })), "{:?}", m.degenerate);
         assert_eq!(m.reason().unwrap(), "HDBSCAN labelled all 200 points noise");
     }
@@ -495,15 +495,15 @@ mod tests {
     fn non_finite_points_are_errors() {
         let mut pts = vec![[0.0, 0.0, 0.0]; 10];
         pts[7] = [0.0, f64::NAN, 1.0];
-        let err = measure_head(&pts, &TraitParams::default(), 0).unwrap_err();
+        let err = measure_head(&pts, &TraitParams::reference(), 0).unwrap_err();
         assert!(matches!(err, PhenotypeError::NonFinitePoint { index: 7, .. }), "{err}");
         pts[7] = [f64::INFINITY, 0.0, 1.0];
-        assert!(measure_head(&pts, &TraitParams::default(), 0).is_err());
+        assert!(measure_head(&pts, &TraitParams::reference(), 0).is_err());
     }
 
     #[test]
     fn invalid_params_are_errors() {
-        let p = TraitParams { width_percentile: 150.0, ..TraitParams::default() };
+        let p = TraitParams { width_percentile: 150.0, ..TraitParams::reference() };
         let err = measure_head(&[[0.0; 3]; 5], &p, 0).unwrap_err().to_string();
         assert!(err.contains("width_percentile"), "{err}");
     }
@@ -512,8 +512,8 @@ mod tests {
     fn measurement_is_deterministic_for_a_seed() {
         let mut rng = shapes::rng(30);
         let pts = shapes::ellipsoid_surface(&mut rng, 7000, [0.04, 0.006, 0.005], [0.0; 3]);
-        let a = measure_head(&pts, &TraitParams::default(), 5).unwrap();
-        let b = measure_head(&pts, &TraitParams::default(), 5).unwrap();
+        let a = measure_head(&pts, &TraitParams::reference(), 5).unwrap();
+        let b = measure_head(&pts, &TraitParams::reference(), 5).unwrap();
         assert_eq!(a, b);
         assert_eq!(a.clean.n_subsampled, 5000);
     }
@@ -536,7 +536,7 @@ mod tests {
                     .iter()
                     .map(|p| [f64::from(p[0]), f64::from(p[1]), f64::from(p[2])])
                     .collect();
-                let m = measure_head(&pts, &TraitParams::default(), u64::from(h.id)).unwrap();
+                let m = measure_head(&pts, &TraitParams::reference(), u64::from(h.id)).unwrap();
                 let t = m.traits.unwrap_or_else(|| panic!("head {}: {:?}", h.id, m.degenerate));
                 [
                     (t.length_m - h.length_m) / h.length_m,

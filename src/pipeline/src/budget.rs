@@ -31,7 +31,7 @@ use wheat3dgs_splat::ply::load_ply;
 use wheat3dgs_splat::sh::rgb_to_sh_dc;
 
 use super::metrics::MATCH_TOLERANCE_M;
-use super::{measure_heads, PipelineError, ProcessOptions};
+use super::{head_clouds, PipelineError, ProcessOptions};
 
 /// Schema id of `budget.json`.
 pub const BUDGET_SCHEMA: &str = "wheat3dgs.error-budget/1";
@@ -229,21 +229,22 @@ pub fn budget(dataset: &Path, out: &Path, opts: &BudgetOptions) -> Result<Budget
         let seg_s = t.elapsed().as_secs_f64();
         let report = seg.report();
         write_json(out.join(format!("{name}-segmentation.json")), &report)?;
+        let t = Instant::now();
+        let clouds = head_clouds(
+            g,
+            &seg.labels,
+            &path,
+            opts.process.head_cloud,
+            Some(&ds),
+            &opts.process.traits,
+            seed,
+        )?;
+        let clouds_s = t.elapsed().as_secs_f64();
         for &m in &opts.methods {
             let t = Instant::now();
-            let heads = measure_heads(
-                g,
-                &seg.labels,
-                &path,
-                Some(&report),
-                opts.process.head_cloud,
-                Some(&ds),
-                &params_for(m),
-                plot,
-                seed,
-            )?;
+            let heads = clouds.measure(&params_for(m), plot, seed, Some(&report))?;
             let est = heads.into_iter().map(|h| h.record).collect();
-            record(name, m, est, MatchBy::Centre, seg_s + t.elapsed().as_secs_f64())?;
+            record(name, m, est, MatchBy::Centre, seg_s + clouds_s + t.elapsed().as_secs_f64())?;
         }
     }
     // d: the pipeline's own heads.
@@ -253,21 +254,22 @@ pub fn budget(dataset: &Path, out: &Path, opts: &BudgetOptions) -> Result<Budget
     })?;
     let seg_json = result.join("segmentation.json");
     let seg: Option<SegmentationReport> = if seg_json.is_file() { Some(read_json(&seg_json)?) } else { None };
+    let t = Instant::now();
+    let clouds = head_clouds(
+        &ply.gaussians,
+        &labels,
+        &labelled,
+        opts.process.head_cloud,
+        Some(&ds),
+        &opts.process.traits,
+        seed,
+    )?;
+    let clouds_s = t.elapsed().as_secs_f64();
     for &m in &opts.methods {
         let t = Instant::now();
-        let heads = measure_heads(
-            &ply.gaussians,
-            &labels,
-            &labelled,
-            seg.as_ref(),
-            opts.process.head_cloud,
-            Some(&ds),
-            &params_for(m),
-            plot,
-            seed,
-        )?;
+        let heads = clouds.measure(&params_for(m), plot, seed, seg.as_ref())?;
         let est = heads.into_iter().map(|h| h.record).collect();
-        record("d_pipeline", m, est, MatchBy::Centre, t.elapsed().as_secs_f64())?;
+        record("d_pipeline", m, est, MatchBy::Centre, clouds_s + t.elapsed().as_secs_f64())?;
     }
     let report = BudgetReport {
         schema: BUDGET_SCHEMA.into(),

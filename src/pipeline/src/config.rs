@@ -33,10 +33,13 @@ pub struct PipelineConfig {
     /// Keep a dataset's existing masks instead of detecting again (datasets that come with
     /// masks, e.g. the paper's release layout).
     pub reuse_masks: bool,
-    /// Cleaning and trait extraction (`[pipeline.traits]`, reference defaults).
+    /// Cleaning and trait extraction (`[pipeline.traits]`: the reference's parameters, the
+    /// `extent` method unless `method = "reference"`).
     pub traits: wheat3dgs_phenotype::TraitParams,
-    /// A head's point cloud for trait extraction: `centres` (the reference: its Gaussian
-    /// centres), `splats` (points drawn from its Gaussians, for coarse reconstructions) or `auto`
+    /// A head's point cloud for trait extraction: `hull` (the default: the surface of the solid
+    /// carved from the head's own rendered silhouettes in the training cameras; heads too few
+    /// pixels across fall back to `auto`), `centres` (the reference: its Gaussian centres),
+    /// `splats` (points drawn from its Gaussians, for coarse reconstructions) or `auto`
     /// (centres when the head has at least 4 × `traits.hdbscan_min_cluster_size` Gaussians).
     pub head_cloud: wheat3dgs_phenotype::HeadCloud,
     /// Factor of the training loss gradient inside the detected head masks (1 = the

@@ -236,11 +236,9 @@ pub fn backend_kind(b: SplatBackend) -> Result<BackendKind, TrainError> {
 }
 
 /// The traits stage on a segmented model, the one implementation behind `wheatd process` and
-/// `wheatd traits`: every labelled head of `g` measured, with the views it was seen in from the
-/// segmentation report when there is one. With [`HeadCloud::Hull`] each head is measured on the
-/// surface of its visual hull in the training cameras of `ds` ([`wheat3dgs_segment3d::hull`],
-/// [`training_cameras`]), a head without one is kept with no traits; the other clouds are
-/// [`batch::measure_gaussian_heads`]'s and do not read `ds`.
+/// `wheatd traits`: every labelled head of `g` measured ([`head_clouds`], then
+/// [`HeadClouds::measure`]), with the views it was seen in from the segmentation report when
+/// there is one.
 #[allow(clippy::too_many_arguments)]
 pub fn measure_heads(
     g: &wheat3dgs_splat::Gaussians,
@@ -253,42 +251,111 @@ pub fn measure_heads(
     plot: Option<&wheat3dgs_core::store::plot::PlotInfo>,
     seed: u64,
 ) -> Result<Vec<batch::MeasuredHead>, PipelineError> {
-    let mut measured: Vec<batch::MeasuredHead> = if cloud == HeadCloud::Hull {
-        let ds = ds.ok_or_else(|| {
-            PipelineError::Options("head cloud hull needs the dataset (the cameras it is carved in)".into())
-        })?;
-        let cameras = &training_cameras(ds)?;
-        if cameras.len() < wheat3dgs_segment3d::hull::MIN_VIEWS {
-            return Err(PipelineError::Options(format!(
-                "head cloud hull needs at least {} cameras, found {}",
-                wheat3dgs_segment3d::hull::MIN_VIEWS,
-                cameras.len()
-            )));
+    head_clouds(g, labels, model, cloud, ds, params, seed)?.measure(params, plot, seed, seg)
+}
+
+/// The cloud each head of a segmented model is measured on ([`head_clouds`]); built once and
+/// measured with any trait method.
+#[derive(Clone, Debug)]
+pub struct HeadClouds {
+    /// `(id, points)` of the heads measured on their hull's surface, read across
+    /// `view_axis`.
+    pub hulls: Vec<(u32, Vec<[f64; 3]>)>,
+    /// `(id, points)` of the heads measured on their Gaussians (centres or splat samples).
+    pub gaussians: Vec<(u32, Vec<[f64; 3]>)>,
+    /// The cameras' mean viewing direction (hull clouds only).
+    pub view_axis: Option<[f64; 3]>,
+    /// The model the heads came from (`source` of every measured head).
+    pub model: PathBuf,
+}
+
+impl HeadClouds {
+    /// Every head measured with `params` (ids ascending); `n_views` from `seg` when given.
+    pub fn measure(
+        &self,
+        params: &TraitParams,
+        plot: Option<&wheat3dgs_core::store::plot::PlotInfo>,
+        seed: u64,
+        seg: Option<&SegmentationReport>,
+    ) -> Result<Vec<batch::MeasuredHead>, PipelineError> {
+        let mut measured = batch::measure_clouds(&self.gaussians, params, plot, seed, &self.model)?;
+        if !self.hulls.is_empty() {
+            let across = TraitParams { view_axis: self.view_axis, ..params.clone() };
+            measured.extend(batch::measure_clouds(&self.hulls, &across, plot, seed, &self.model)?);
+            measured.sort_by_key(|m| m.record.id);
         }
-        let opts = wheat3dgs_splat::render::RenderOptions::default();
-        let views = wheat3dgs_segment3d::hull::hull_views(g, cameras, &opts)?;
-        let hulls = wheat3dgs_segment3d::hull::carve_heads(g, labels, &views, &opts)?;
-        let clouds: Vec<(u32, Vec<[f64; 3]>)> =
-            hulls.into_iter().map(|(id, h)| (id, h.map(|h| h.surface).unwrap_or_default())).collect();
-        let params = TraitParams {
-            view_axis: Some(wheat3dgs_segment3d::hull::mean_view_axis(cameras)),
-            ..params.clone()
-        };
-        batch::measure_clouds(&clouds, &params, plot, seed, model)?
-    } else {
-        batch::measure_gaussian_heads(g, labels, cloud, params, plot, seed, model)?
-            .into_iter()
-            .map(|(m, _)| m)
-            .collect()
-    };
-    if let Some(seg) = seg {
-        for m in &mut measured {
-            if let Some(h) = seg.heads.iter().find(|h| h.id == m.record.id) {
-                m.record.n_views = u32::try_from(h.n_views).unwrap_or(u32::MAX);
+        if let Some(seg) = seg {
+            for m in &mut measured {
+                if let Some(h) = seg.heads.iter().find(|h| h.id == m.record.id) {
+                    m.record.n_views = u32::try_from(h.n_views).unwrap_or(u32::MAX);
+                }
+            }
+        }
+        Ok(measured)
+    }
+}
+
+/// Each labelled head's cloud per `cloud`. With [`HeadCloud::Hull`] a head is measured on the
+/// surface of its visual hull in the training cameras of `ds` ([`wheat3dgs_segment3d::hull`],
+/// [`training_cameras`]); one whose hull is missing (seen in too few views) or not resolved
+/// ([`wheat3dgs_segment3d::hull::HeadHull::resolved`]: too few pixels across) is measured on
+/// its Gaussians as [`HeadCloud::Auto`] would. The other clouds are
+/// [`batch::gaussian_head_clouds`]'s and do not read `ds`.
+pub fn head_clouds(
+    g: &wheat3dgs_splat::Gaussians,
+    labels: &[u32],
+    model: &Path,
+    cloud: HeadCloud,
+    ds: Option<&Dataset>,
+    params: &TraitParams,
+    seed: u64,
+) -> Result<HeadClouds, PipelineError> {
+    let model = model.to_path_buf();
+    if cloud != HeadCloud::Hull {
+        let gaussians = batch::gaussian_head_clouds(g, labels, cloud, params, seed, &model)?;
+        return Ok(HeadClouds { hulls: Vec::new(), gaussians, view_axis: None, model });
+    }
+    let ds = ds.ok_or_else(|| {
+        PipelineError::Options("head cloud hull needs the dataset (the cameras it is carved in)".into())
+    })?;
+    let cameras = &training_cameras(ds)?;
+    if cameras.len() < wheat3dgs_segment3d::hull::MIN_VIEWS {
+        return Err(PipelineError::Options(format!(
+            "head cloud hull needs at least {} cameras, found {}",
+            wheat3dgs_segment3d::hull::MIN_VIEWS,
+            cameras.len()
+        )));
+    }
+    let opts = wheat3dgs_splat::render::RenderOptions::default();
+    let views = wheat3dgs_segment3d::hull::hull_views(g, cameras, &opts)?;
+    let carved = wheat3dgs_segment3d::hull::carve_heads(g, labels, &views, &opts)?;
+    let mut fallback: std::collections::BTreeSet<u32> = Default::default();
+    let mut hulls = Vec::new();
+    for (id, h) in carved {
+        match h {
+            Some(h) if h.resolved() => hulls.push((id, h.surface)),
+            _ => {
+                fallback.insert(id);
             }
         }
     }
-    Ok(measured)
+    let gaussians = if fallback.is_empty() {
+        Vec::new()
+    } else {
+        tracing::info!(
+            heads = fallback.len(),
+            hulls = hulls.len(),
+            "heads without a resolved hull measured on their Gaussians (auto)"
+        );
+        let only: Vec<u32> = labels.iter().map(|&l| if fallback.contains(&l) { l } else { 0 }).collect();
+        batch::gaussian_head_clouds(g, &only, HeadCloud::Auto, params, seed, &model)?
+    };
+    Ok(HeadClouds {
+        hulls,
+        gaussians,
+        view_axis: Some(wheat3dgs_segment3d::hull::mean_view_axis(cameras)),
+        model,
+    })
 }
 
 /// The cameras of a dataset's training views (the held-out cameras 11 and 12 excluded), as the

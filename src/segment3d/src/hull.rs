@@ -53,6 +53,13 @@ pub const MIN_VIEWS: usize = 3;
 pub const MAX_BOX_HALF_M: f64 = 0.02;
 /// Standard deviations of a Gaussian's box (the renderer's footprint ends at 3σ).
 pub const BOX_SIGMA: f64 = 3.0;
+/// A hull is only a measurement when it is at least this many pixels across in the median
+/// view ([`HeadHull::width_px`]): a head a pixel or two across renders as a blurred stroke
+/// whose alpha-0.5 outlines, intersected, shave it away (on the `tiny` preset, ~1.5 px per
+/// head, hulls lose most of their width and volume; on `small`, 3-5 px, they are within a
+/// few per cent). The pipeline measures such heads from their Gaussians instead
+/// ([`HeadHull::resolved`]).
+pub const MIN_WIDTH_PX: f32 = 2.5;
 
 /// One head's hull.
 #[derive(Clone, Debug, PartialEq)]
@@ -65,6 +72,21 @@ pub struct HeadHull {
     pub voxel_m: f64,
     /// Views that constrained the hull (rendered the instance).
     pub n_views: usize,
+    /// The hull's width across the view in pixels, the median over its views: per view the
+    /// minor axis of the solid in the image plane (`2 √(5 λ_min)` of the inside voxels'
+    /// covariance projected on the camera's x and y axes: the full width of a solid
+    /// ellipsoid) times `fx` over the depth of its centroid. Read from the carved solid, not
+    /// the silhouettes (those are widened by the splats' blur), so a hull shaved thin by
+    /// outlines only a pixel or two across reads thin too.
+    pub width_px: f32,
+}
+
+impl HeadHull {
+    /// Whether the head was resolved finely enough for its hull to measure it
+    /// ([`MIN_WIDTH_PX`]).
+    pub fn resolved(&self) -> bool {
+        self.width_px >= MIN_WIDTH_PX
+    }
 }
 
 /// A camera the hulls are carved in, with the whole model's median depth image
@@ -253,12 +275,57 @@ pub fn carve_head(
             }
         }
     }
+    // Mean and covariance of the inside voxels' centres.
+    let (mut mean, mut cov) = ([0.0f64; 3], [[0.0f64; 3]; 3]);
+    for k in 0..dims[2] {
+        for j in 0..dims[1] {
+            for i in 0..dims[0] {
+                if inside[idx(i, j, k)] {
+                    let c = centre(i, j, k);
+                    for a in 0..3 {
+                        mean[a] += c[a];
+                        for b in 0..3 {
+                            cov[a][b] += c[a] * c[b];
+                        }
+                    }
+                }
+            }
+        }
+    }
+    let nf = count as f64;
+    mean = mean.map(|v| v / nf);
+    for a in 0..3 {
+        for b in 0..3 {
+            cov[a][b] = cov[a][b] / nf - mean[a] * mean[b];
+        }
+    }
+    let mut widths: Vec<f32> = views.iter().map(|v| width_in_view(&v.view.camera, mean, &cov)).collect();
+    widths.sort_by(f32::total_cmp);
     Ok(Some(HeadHull {
         surface,
         volume_m3: count as f64 * voxel.powi(3),
         voxel_m: voxel,
         n_views: views.len(),
+        width_px: widths[widths.len() / 2],
     }))
+}
+
+/// The width in pixels of a solid with centroid `mean` and covariance `cov` seen by `cam`
+/// ([`HeadHull::width_px`]).
+fn width_in_view(cam: &SplatCamera, mean: [f64; 3], cov: &[[f64; 3]; 3]) -> f32 {
+    let row = |r: usize| [0, 1, 2].map(|c| f64::from(cam.rotation[3 * r + c]));
+    let (x, y) = (row(0), row(1));
+    let q = |u: [f64; 3], v: [f64; 3]| -> f64 {
+        (0..3).map(|a| (0..3).map(|b| u[a] * cov[a][b] * v[b]).sum::<f64>()).sum()
+    };
+    let (cxx, cyy, cxy) = (q(x, x), q(y, y), q(x, y));
+    let disc = (0.25 * (cxx - cyy).powi(2) + cxy * cxy).sqrt();
+    let minor = (0.5 * (cxx + cyy) - disc).max(0.0);
+    let z = f64::from(cam.world_to_cam(mean.map(|v| v as f32))[2]);
+    if z <= 0.0 {
+        return 0.0;
+    }
+    (2.0 * (5.0 * minor).sqrt() * f64::from(cam.fx) / z) as f32
 }
 
 /// Union of the Gaussians' 3σ axis-aligned boxes (each capped at [`MAX_BOX_HALF_M`]); `None`
@@ -488,13 +555,17 @@ mod tests {
 
     /// 31 cameras 0.4 m away: one above, and rings at ±30, ±55 and ±80° elevation.
     fn cameras_around() -> Vec<SplatCamera> {
-        let mut cams = vec![look_at([0.0, 0.0, 0.4], [0.0; 3], 400, 1000.0)];
+        cameras_around_with_focal(1000.0)
+    }
+
+    fn cameras_around_with_focal(f: f32) -> Vec<SplatCamera> {
+        let mut cams = vec![look_at([0.0, 0.0, 0.4], [0.0; 3], 400, f)];
         for (elev, n) in [(30.0f64, 5usize), (55.0, 5), (80.0, 5), (-30.0, 5), (-55.0, 5), (-80.0, 5)] {
             for k in 0..n {
                 let az = std::f64::consts::TAU * (k as f64 + 0.3 * elev / 30.0) / n as f64;
                 let (e, a) = (elev.to_radians(), az);
                 let pos = [0.4 * e.cos() * a.cos(), 0.4 * e.cos() * a.sin(), 0.4 * e.sin()];
-                cams.push(look_at(pos, [0.0; 3], 400, 1000.0));
+                cams.push(look_at(pos, [0.0; 3], 400, f));
             }
         }
         cams
@@ -591,6 +662,25 @@ mod tests {
         let err =
             carve_heads(&g, &vec![1; g.len() - 1], &plain(&cams), &RenderOptions::default()).unwrap_err();
         assert!(err.to_string().contains("one instance label per Gaussian"), "{err}");
+    }
+
+    /// The hull's width in pixels tells a resolved head from a blurred stroke: at f = 1000 px
+    /// and 0.4 m the 1.2–1.6 cm wide head spans 30–40 px (width_px within 25–45, resolved); at
+    /// f = 40 px it spans 1.2–1.6 px (`tiny`'s heads), and its hull is either gone or not
+    /// resolved (measured: 40.8 px; 2.2 px).
+    #[test]
+    fn silhouette_width_in_pixels_tells_a_resolved_hull_from_a_blurred_stroke() {
+        let g = ellipsoid_model([0.045, 0.008, 0.006]);
+        let ids: Vec<u32> = (0..g.len() as u32).collect();
+        let opts = RenderOptions::default();
+        let fine = carve_head(&g, &ids, &plain(&cameras_around()), &opts).unwrap().unwrap();
+        assert!((25.0..45.0).contains(&fine.width_px), "width {} px", fine.width_px);
+        assert!(fine.resolved());
+        let coarse = carve_head(&g, &ids, &plain(&cameras_around_with_focal(40.0)), &opts).unwrap();
+        if let Some(h) = &coarse {
+            assert!(h.width_px < MIN_WIDTH_PX, "width {} px", h.width_px);
+            assert!(!h.resolved());
+        }
     }
 
     #[test]

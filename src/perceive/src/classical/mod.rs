@@ -29,6 +29,15 @@
 //! 4. **Selection**: candidates scoring at least `min_score` and no larger than `max_area`, best
 //!    first; one is kept when at most `max_overlap` of its pixels belong to kept ones, and it
 //!    keeps only its unclaimed pixels (instances never overlap).
+//! 5. **Tips** ([`grow`]): the kept instances are the heads' most certain pixels, which stop
+//!    short of the tips; each grows past its ends along its major axis, within the band it
+//!    spans across that axis, into unclaimed pixels of probability >= `grow_level` (0.3), up to
+//!    `grow_px` (3) steps, nearer instances first. On `small` seed 5 (not a detector fitting
+//!    seed) this moved the pipeline's median head length from -5.6 % to -2.6 % and volume from
+//!    -3.0 % to +2.5 % (recall 0.71 -> 0.73, precision 0.85 -> 0.87), while the per-view mask
+//!    IoU fell from 0.714 to 0.691: the grown pixels reach the tips but also some leaf beyond
+//!    them. Tried there and not kept: growth in every direction (length -0.8 %, width +2.9 %,
+//!    volume +8.2 %), within the band only (width +2.5 %, volume +7.3 %), 6 steps (MAPEs worse).
 //!
 //! Fitting (`scripts/fit_classical.py`, scikit-learn; needs only annotated images in the dataset
 //! layout): pixel samples are every pixel of a required head and four times as many background
@@ -45,8 +54,9 @@
 //! ```
 //!
 //! Measured on the simulator (release build, all 36 views, heads at least half visible, a
-//! match at mask IoU 0.5 or more; see `tests/detect.rs`), held-out datasets: `small` seed 1
-//! precision 0.81, recall 0.59, mean IoU 0.71; seed 3 0.79 / 0.45 / 0.71; `plot` seed 1 0.78 /
+//! match at mask IoU 0.5 or more; see `tests/detect.rs`), held-out datasets, before step 5:
+//! `small` seed 1 precision 0.81, recall 0.59, mean IoU 0.71; seed 3 0.79 / 0.45 / 0.71 (with
+//! step 5: 0.79 / 0.45 / 0.68); `plot` seed 1 0.78 /
 //! 0.48 / 0.68; `tiny` seed 1 (heads of a few pixels) 0.41 / 0.07. The colour-threshold detector
 //! it replaces gave 0.74 / 0.27, 0.70 / 0.21 and 0.82 / 0.25 (it seeded regions only at sunlit
 //! pixels, and about 40 % of the heads have none). What limits recall now is size: on `small`
@@ -101,6 +111,12 @@ pub struct ClassicalConfig {
     pub max_overlap: f32,
     /// Instances scoring below this are dropped.
     pub min_score: f32,
+    /// Step 5: each kept instance grows into unclaimed pixels of probability at least
+    /// `grow_level` within `grow_px` steps (8-connected, working-frame pixels) of it, nearer
+    /// instances first; 0 = no growth.
+    pub grow_px: u32,
+    /// Probability a pixel needs to be grown into (in (0, 1)).
+    pub grow_level: f32,
 }
 
 impl Default for ClassicalConfig {
@@ -115,6 +131,8 @@ impl Default for ClassicalConfig {
             split_min_separation: 3.5,
             max_overlap: 0.3,
             min_score: 0.5,
+            grow_px: 3,
+            grow_level: 0.3,
         }
     }
 }
@@ -141,6 +159,9 @@ impl ClassicalConfig {
             if !(0.0..1.0).contains(&v) {
                 return Err(format!("classical.{k} must be in [0, 1), found {v}"));
             }
+        }
+        if !(self.grow_level > 0.0 && self.grow_level < 1.0) {
+            return Err(format!("classical.grow_level must be in (0, 1), found {}", self.grow_level));
         }
         for (k, v) in
             [("split_min_peak", self.split_min_peak), ("split_min_separation", self.split_min_separation)]
@@ -478,6 +499,8 @@ fn ring_mean(val: &[f32], w: usize, h: usize, pixels: &[usize]) -> Option<f32> {
 /// (the pixel probabilities are summarised in the latter).
 pub struct Analysis {
     pub features: PixelFeatures,
+    /// Pixel probabilities (exact down to the lowest level or `grow_level`, whichever is lower).
+    pub prob: Vec<f32>,
     pub candidates: Vec<(Candidate, [f32; REGION_FEATURES])>,
 }
 
@@ -491,7 +514,8 @@ fn area_scale(c: &ClassicalConfig, w: usize) -> (f32, usize) {
 /// Steps 1–3 (without the region score) of the working frame `work`.
 pub fn analyse(pixel: &Forest, work: &RgbImage, c: &ClassicalConfig) -> Analysis {
     let features = PixelFeatures::new(work);
-    let prob = probability_map(pixel, &features, lowest_level(c));
+    let floor = if c.grow_px > 0 { lowest_level(c).min(c.grow_level) } else { lowest_level(c) };
+    let prob = probability_map(pixel, &features, floor);
     let (scale, min_px) = area_scale(c, features.w);
     let cands = candidates(&prob, features.w, features.h, c, None, true, min_px);
     let candidates = cands
@@ -501,7 +525,87 @@ pub fn analyse(pixel: &Forest, work: &RgbImage, c: &ClassicalConfig) -> Analysis
             (cand, x)
         })
         .collect();
-    Analysis { features, candidates }
+    Analysis { features, prob, candidates }
+}
+
+/// Step 5: grows the instances `kept` (best first, pixels disjoint) into unclaimed pixels with
+/// `prob >= level` within `steps` 8-connected steps, breadth first so a pixel goes to the
+/// nearest instance (the better one on a tie), and only past the ends of each instance along
+/// its major axis, within the band its own pixels span across that axis (a head's core
+/// extended to its tips, not widened).
+pub fn grow(kept: &mut [(Vec<usize>, f32)], prob: &[f32], w: usize, h: usize, level: f32, steps: u32) {
+    if steps == 0 {
+        return;
+    }
+    // Per instance: centroid, unit minor axis, the band |offset along minor| <= half, and the
+    // span of its pixels along the major axis.
+    let bands: Vec<([f64; 2], [f64; 2], f64, [f64; 2])> = kept
+        .iter()
+        .map(|(pixels, _)| {
+            let n = pixels.len().max(1) as f64;
+            let (mut mx, mut my) = (0.0, 0.0);
+            for &i in pixels {
+                mx += (i % w) as f64;
+                my += (i / w) as f64;
+            }
+            let (mx, my) = (mx / n, my / n);
+            let (mut sxx, mut syy, mut sxy) = (0.0, 0.0, 0.0);
+            for &i in pixels {
+                let (dx, dy) = ((i % w) as f64 - mx, (i / w) as f64 - my);
+                sxx += dx * dx;
+                syy += dy * dy;
+                sxy += dx * dy;
+            }
+            // Major axis angle of the second moments; the minor axis is perpendicular.
+            let theta = 0.5 * (2.0 * sxy).atan2(sxx - syy);
+            let minor = [-theta.sin(), theta.cos()];
+            let half = pixels
+                .iter()
+                .map(|&i| (((i % w) as f64 - mx) * minor[0] + ((i / w) as f64 - my) * minor[1]).abs())
+                .fold(0.0, f64::max);
+            let span = pixels.iter().fold([f64::INFINITY, f64::NEG_INFINITY], |s, &i| {
+                let a = ((i % w) as f64 - mx) * minor[1] - ((i / w) as f64 - my) * minor[0];
+                [s[0].min(a), s[1].max(a)]
+            });
+            ([mx, my], minor, half + 0.5, span)
+        })
+        .collect();
+    // Beyond the ends of the core along its major axis, within its band.
+    let in_band = |k: usize, j: usize| {
+        let (c, m, half, span) = &bands[k];
+        let (dx, dy) = ((j % w) as f64 - c[0], (j / w) as f64 - c[1]);
+        let along = dx * m[1] - dy * m[0];
+        (dx * m[0] + dy * m[1]).abs() <= *half && (along < span[0] + 0.5 || along > span[1] - 0.5)
+    };
+    let mut owner = vec![u32::MAX; w * h];
+    let mut front: Vec<(usize, u32)> = Vec::new();
+    for (k, (pixels, _)) in kept.iter().enumerate() {
+        for &i in pixels {
+            owner[i] = k as u32;
+            front.push((i, k as u32));
+        }
+    }
+    for _ in 0..steps {
+        let mut next = Vec::new();
+        for &(i, k) in &front {
+            for j in neighbours(i, w, h) {
+                if owner[j] == u32::MAX && prob[j] >= level && in_band(k as usize, j) {
+                    owner[j] = k;
+                    next.push((j, k));
+                }
+            }
+        }
+        if next.is_empty() {
+            break;
+        }
+        for &(j, k) in &next {
+            kept[k as usize].0.push(j);
+        }
+        front = next;
+    }
+    for (pixels, _) in kept.iter_mut() {
+        pixels.sort_unstable();
+    }
 }
 
 /// Step 4: the best candidates whose overlap with better ones is at most `max_overlap`, each
@@ -576,7 +680,8 @@ impl Detector for ClassicalDetector {
             })
             .filter(|(_, s)| *s >= c.min_score)
             .collect();
-        let kept = select(scored, w * h, c.max_overlap, min_px);
+        let mut kept = select(scored, w * h, c.max_overlap, min_px);
+        grow(&mut kept, &a.prob, w, h, c.grow_level, c.grow_px);
         let mut dets: Vec<Detection> = kept
             .into_par_iter()
             .filter_map(|(pixels, score)| {
@@ -990,6 +1095,51 @@ mod tests {
         assert_eq!(select(vec![(a, 0.9), (b, 0.8)], 20, 0.3, 1).len(), 1);
     }
 
+    /// Growth extends an instance along its major axis into probable pixels, not across it,
+    /// not into improbable pixels, and a pixel between two instances goes to the nearer one.
+    #[test]
+    fn growth_extends_cores_along_their_axis_only() {
+        let (w, h) = (20usize, 9usize);
+        // A probable horizontal strip (rows 3..=5, columns 1..=18) with a probable bulge above
+        // it (rows 0..=2, columns 8..=11), improbable elsewhere.
+        let mut p = vec![0.1f32; w * h];
+        for y in 0..h {
+            for x in 0..w {
+                let strip = (3..=5).contains(&y) && (1..=18).contains(&x);
+                let bulge = y <= 2 && (8..=11).contains(&x);
+                if strip || bulge {
+                    p[y * w + x] = 0.4;
+                }
+            }
+        }
+        // The core: rows 3..=5, columns 7..=12 (major axis horizontal).
+        let core: Vec<usize> = (3..=5).flat_map(|y| (7..=12).map(move |x| y * w + x)).collect();
+        let mut kept = vec![(core.clone(), 0.9)];
+        grow(&mut kept, &p, w, h, 0.3, 3);
+        let px = &kept[0].0;
+        let has = |x: usize, y: usize| px.binary_search(&(y * w + x)).is_ok();
+        // Three steps along the axis each way, within the strip.
+        assert!(has(4, 4) && has(15, 4) && !has(3, 4) && !has(16, 4), "{px:?}");
+        // Not across: the bulge above the core stays out.
+        assert!(!has(9, 2) && !has(10, 0));
+        assert_eq!(px.len(), 3 * 12);
+        // Below the level nothing grows; zero steps changes nothing.
+        let mut k = vec![(core.clone(), 0.9)];
+        grow(&mut k, &p, w, h, 0.5, 3);
+        assert_eq!(k[0].0, core);
+        grow(&mut k, &p, w, h, 0.3, 0);
+        assert_eq!(k[0].0, core);
+        // Two cores on one strip: the pixels between them split by distance.
+        let left: Vec<usize> = (3..=5).flat_map(|y| (1..=3).map(move |x| y * w + x)).collect();
+        let right: Vec<usize> = (3..=5).flat_map(|y| (9..=11).map(move |x| y * w + x)).collect();
+        let mut two = vec![(left, 0.9), (right, 0.8)];
+        grow(&mut two, &p, w, h, 0.3, 10);
+        let owns = |k: usize, x: usize| two[k].0.binary_search(&(4 * w + x)).is_ok();
+        assert!(owns(0, 5) && owns(1, 7) && owns(1, 18));
+        // Column 6 is 3 steps from both: the better (first) instance takes it.
+        assert!(owns(0, 6) && !owns(1, 6));
+    }
+
     #[test]
     fn region_features_hand_computed() {
         // 6 x 5 grey frame (value 0.4) with a 2 x 2 block of (0.8, 0.8, 0.4) at x 2..4, y 1..3;
@@ -1037,6 +1187,8 @@ mod tests {
         assert!(c.validate().unwrap_err().contains("classical.min_area"));
         let c = ClassicalConfig { max_overlap: 1.0, ..Default::default() };
         assert!(c.validate().unwrap_err().contains("classical.max_overlap"));
+        let c = ClassicalConfig { grow_level: 0.0, ..Default::default() };
+        assert!(c.validate().unwrap_err().contains("classical.grow_level"));
         let c = ClassicalConfig { split_min_peak: f32::NAN, ..Default::default() };
         assert!(c.validate().unwrap_err().contains("classical.split_min_peak"));
     }
