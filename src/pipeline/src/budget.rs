@@ -209,6 +209,26 @@ pub fn budget(dataset: &Path, out: &Path, opts: &BudgetOptions) -> Result<Budget
         Ok(())
     };
     let params_for = |m: TraitMethod| TraitParams { method: m, ..opts.process.traits.clone() };
+    // One carving of a labelled model's heads, measured with every method: (method, heads,
+    // seconds of the carving and that measurement).
+    let measure_methods = |g: &wheat3dgs_splat::Gaussians,
+                           labels: &[u32],
+                           model: &Path,
+                           seg: Option<&SegmentationReport>|
+     -> Result<Vec<(TraitMethod, Vec<HeadRecord>, f64)>, PipelineError> {
+        let t = Instant::now();
+        let clouds =
+            head_clouds(g, labels, model, opts.process.head_cloud, Some(&ds), &opts.process.traits, seed)?;
+        let clouds_s = t.elapsed().as_secs_f64();
+        opts.methods
+            .iter()
+            .map(|&m| {
+                let t = Instant::now();
+                let heads = clouds.measure(&params_for(m), plot, seed, seg)?;
+                Ok((m, heads.into_iter().map(|h| h.record).collect(), clouds_s + t.elapsed().as_secs_f64()))
+            })
+            .collect()
+    };
 
     // a: exact surfaces.
     for &m in &opts.methods {
@@ -229,22 +249,8 @@ pub fn budget(dataset: &Path, out: &Path, opts: &BudgetOptions) -> Result<Budget
         let seg_s = t.elapsed().as_secs_f64();
         let report = seg.report();
         write_json(out.join(format!("{name}-segmentation.json")), &report)?;
-        let t = Instant::now();
-        let clouds = head_clouds(
-            g,
-            &seg.labels,
-            &path,
-            opts.process.head_cloud,
-            Some(&ds),
-            &opts.process.traits,
-            seed,
-        )?;
-        let clouds_s = t.elapsed().as_secs_f64();
-        for &m in &opts.methods {
-            let t = Instant::now();
-            let heads = clouds.measure(&params_for(m), plot, seed, Some(&report))?;
-            let est = heads.into_iter().map(|h| h.record).collect();
-            record(name, m, est, MatchBy::Centre, seg_s + clouds_s + t.elapsed().as_secs_f64())?;
+        for (m, est, secs) in measure_methods(g, &seg.labels, &path, Some(&report))? {
+            record(name, m, est, MatchBy::Centre, seg_s + secs)?;
         }
     }
     // d: the pipeline's own heads.
@@ -254,22 +260,8 @@ pub fn budget(dataset: &Path, out: &Path, opts: &BudgetOptions) -> Result<Budget
     })?;
     let seg_json = result.join("segmentation.json");
     let seg: Option<SegmentationReport> = if seg_json.is_file() { Some(read_json(&seg_json)?) } else { None };
-    let t = Instant::now();
-    let clouds = head_clouds(
-        &ply.gaussians,
-        &labels,
-        &labelled,
-        opts.process.head_cloud,
-        Some(&ds),
-        &opts.process.traits,
-        seed,
-    )?;
-    let clouds_s = t.elapsed().as_secs_f64();
-    for &m in &opts.methods {
-        let t = Instant::now();
-        let heads = clouds.measure(&params_for(m), plot, seed, seg.as_ref())?;
-        let est = heads.into_iter().map(|h| h.record).collect();
-        record("d_pipeline", m, est, MatchBy::Centre, clouds_s + t.elapsed().as_secs_f64())?;
+    for (m, est, secs) in measure_methods(&ply.gaussians, &labels, &labelled, seg.as_ref())? {
+        record("d_pipeline", m, est, MatchBy::Centre, secs)?;
     }
     let report = BudgetReport {
         schema: BUDGET_SCHEMA.into(),

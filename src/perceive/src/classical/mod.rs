@@ -542,20 +542,7 @@ pub fn grow(kept: &mut [(Vec<usize>, f32)], prob: &[f32], w: usize, h: usize, le
     let bands: Vec<([f64; 2], [f64; 2], f64, [f64; 2])> = kept
         .iter()
         .map(|(pixels, _)| {
-            let n = pixels.len().max(1) as f64;
-            let (mut mx, mut my) = (0.0, 0.0);
-            for &i in pixels {
-                mx += (i % w) as f64;
-                my += (i / w) as f64;
-            }
-            let (mx, my) = (mx / n, my / n);
-            let (mut sxx, mut syy, mut sxy) = (0.0, 0.0, 0.0);
-            for &i in pixels {
-                let (dx, dy) = ((i % w) as f64 - mx, (i / w) as f64 - my);
-                sxx += dx * dx;
-                syy += dy * dy;
-                sxy += dx * dy;
-            }
+            let (_, mx, my, sxx, syy, sxy) = pixel_moments(pixels, w);
             // Major axis angle of the second moments; the minor axis is perpendicular.
             let theta = 0.5 * (2.0 * sxy).atan2(sxx - syy);
             let minor = [-theta.sin(), theta.cos()];
@@ -954,8 +941,9 @@ pub fn upsample_mask(m: &LocalMask, from: (u32, u32), to: (u32, u32)) -> LocalMa
     local_mask(&pixels, to.0 as usize)
 }
 
-/// Elongation: ratio of the standard deviations along the principal axes.
-fn elongation(pixels: &[usize], w: usize) -> f32 {
+/// Second moments of pixels of a `w`-wide frame: `(n, mean x, mean y, Σdx², Σdy², Σdxdy)`,
+/// the sums about the mean.
+fn pixel_moments(pixels: &[usize], w: usize) -> (f64, f64, f64, f64, f64, f64) {
     let n = pixels.len() as f64;
     let (mut sx, mut sy) = (0.0, 0.0);
     for &i in pixels {
@@ -970,6 +958,12 @@ fn elongation(pixels: &[usize], w: usize) -> f32 {
         cyy += dy * dy;
         cxy += dx * dy;
     }
+    (n, mx, my, cxx, cyy, cxy)
+}
+
+/// Elongation: ratio of the standard deviations along the principal axes.
+fn elongation(pixels: &[usize], w: usize) -> f32 {
+    let (n, _, _, cxx, cyy, cxy) = pixel_moments(pixels, w);
     let (a, b, c) = (cxx / n + 1.0 / 12.0, cyy / n + 1.0 / 12.0, cxy / n);
     let disc = (((a - b) / 2.0).powi(2) + c * c).sqrt();
     let (l1, l2) = ((a + b) / 2.0 + disc, ((a + b) / 2.0 - disc).max(1.0 / 12.0));
