@@ -11,10 +11,32 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use wheat3dgs_hal::aravis::{describe, discover, AravisCamera, AravisSettings};
-use wheat3dgs_hal::{Camera, CameraConfig, ErrorKind, PixelFormat, Roi, SystemClock, TriggerMode};
+use wheat3dgs_hal::{Camera, CameraConfig, ErrorKind, Frame, PixelFormat, Roi, SystemClock, TriggerMode};
 
 const FAKE: &str = "arv-fake-gv-camera-0.8";
 const GRAB: Duration = Duration::from_secs(5);
+/// Damaged frames one shot may re-trigger past before the test fails.
+const MAX_DAMAGED: u64 = 5;
+
+/// Triggers and grabs one frame, re-triggering after a damaged one (`Incomplete`), as the
+/// daemon's capture does (`capture.rs`, attempts on `Timeout | Incomplete`): on a loaded 2-core
+/// machine the fake camera's UDP packets are sometimes lost on loopback and libaravis hands
+/// back a buffer it never filled (status `Cleared`, seen once in CI). Returns the frame and how
+/// many damaged frames came before it; any other error, or more than [`MAX_DAMAGED`], fails.
+fn shot(cam: &mut AravisCamera) -> (Frame, u64) {
+    let mut damaged = 0;
+    loop {
+        cam.trigger().expect("trigger");
+        match cam.grab(GRAB) {
+            Ok(f) => return (f, damaged),
+            Err(e) if e.kind() == ErrorKind::Incomplete && damaged < MAX_DAMAGED => {
+                eprintln!("damaged frame, re-triggering: {e}");
+                damaged += 1;
+            }
+            Err(e) => panic!("frame: {e}"),
+        }
+    }
+}
 
 /// Makes `addr` an address of the loopback interface (the fake camera binds to an interface
 /// address, and only 127.0.0.1 exists by default).
@@ -134,22 +156,29 @@ fn software_triggered_frames_have_the_configured_size_format_and_statistics() {
     assert!(cam.info().trigger_lines.contains(&0), "{:?}", cam.info().trigger_lines);
     cam.configure(&small(PixelFormat::Rgb8)).expect("configure");
     cam.arm(TriggerMode::Software).expect("arm");
+    let mut damaged = 0;
     for i in 0..5u64 {
-        cam.trigger().expect("trigger");
-        let f = cam.grab(GRAB).expect("frame");
+        let (f, d) = shot(&mut cam);
+        damaged += d;
         assert_eq!((f.image.width, f.image.height, f.image.format), (64, 48, PixelFormat::Rgb8));
         assert_eq!(f.image.data.len(), 64 * 48 * 3);
-        assert_eq!(f.sequence, i);
+        // A damaged frame still took its frame id.
+        assert_eq!(f.sequence, i + damaged);
         assert!(f.device_timestamp_ns.is_some());
         f.verify().expect("length matches");
     }
     let st = cam.stats();
-    assert_eq!((st.triggers, st.frames_delivered, st.timeouts, st.disconnects), (5, 5, 0, 0));
+    assert_eq!(
+        (st.triggers, st.frames_delivered, st.incomplete, st.timeouts, st.disconnects),
+        (5 + damaged, 5, damaged, 0, 0)
+    );
     let t = cam.transport_stats().expect("transport stats");
     assert!(t.completed_buffers >= 5, "{t:?}");
     // 3072-byte frames in packets of at most 1500 bytes: at least 3 data packets each.
     assert!(t.received_packets >= 15, "{t:?}");
-    assert_eq!((t.missing_packets, t.frames_lost), (0, 0), "{t:?}");
+    if damaged == 0 {
+        assert_eq!((t.missing_packets, t.frames_lost), (0, 0), "{t:?}");
+    }
     // Nothing triggered: a timeout, counted.
     let e = cam.grab(Duration::from_millis(200)).expect_err("no trigger");
     assert_eq!(e.kind(), ErrorKind::Timeout, "{e}");
@@ -158,8 +187,7 @@ fn software_triggered_frames_have_the_configured_size_format_and_statistics() {
     cam.disarm().expect("disarm");
     cam.configure(&small(PixelFormat::Mono8)).expect("mono");
     cam.arm(TriggerMode::Software).expect("arm");
-    cam.trigger().expect("trigger");
-    let f = cam.grab(GRAB).expect("frame");
+    let (f, _) = shot(&mut cam);
     assert_eq!((f.image.format, f.image.data.len()), (PixelFormat::Mono8, 64 * 48));
 }
 
@@ -188,8 +216,7 @@ fn bad_requests_are_rejected_with_their_kind() {
     let mut cam = AravisCamera::open("c03", "", &bg, clock.clone()).expect("BayerBG8 is offered");
     cam.configure(&small(PixelFormat::Rgb8)).expect("configure");
     cam.arm(TriggerMode::Software).expect("arm");
-    cam.trigger().expect("trigger");
-    assert_eq!(cam.grab(GRAB).expect("frame").image.data.len(), 64 * 48 * 3);
+    assert_eq!(shot(&mut cam).0.image.data.len(), 64 * 48 * 3);
     drop(cam);
     let yuv = AravisSettings { sensor_format: Some("Mono12".into()), ..settings(&fake.addr) };
     let e = AravisCamera::open("c03", "", &yuv, clock).expect_err("not a known format");
@@ -217,8 +244,7 @@ fn killed_camera_is_disconnected_then_reconnects_when_it_returns() {
         AravisCamera::open("c04", "", &settings(&fake.addr), Arc::new(SystemClock::new())).expect("open");
     cam.configure(&small(PixelFormat::Mono8)).expect("configure");
     cam.arm(TriggerMode::Software).expect("arm");
-    cam.trigger().expect("trigger");
-    cam.grab(GRAB).expect("first frame");
+    shot(&mut cam);
     assert!(cam.is_connected());
 
     fake.kill();
@@ -244,20 +270,24 @@ fn killed_camera_is_disconnected_then_reconnects_when_it_returns() {
 
     fake.restart();
     let mut back = None;
+    let mut seen = Vec::new();
     for _ in 0..50 {
         match cam.trigger().and_then(|()| cam.grab(GRAB)) {
             Ok(f) => {
                 back = Some(f);
                 break;
             }
-            Err(e) => assert!(
-                matches!(e.kind(), ErrorKind::Disconnected | ErrorKind::Timeout),
-                "unexpected error while reconnecting: {e}"
-            ),
+            Err(e) => {
+                assert!(
+                    matches!(e.kind(), ErrorKind::Disconnected | ErrorKind::Timeout | ErrorKind::Incomplete),
+                    "unexpected error while reconnecting: {e}"
+                );
+                seen.push(e.to_string());
+            }
         }
         std::thread::sleep(Duration::from_millis(100));
     }
-    let f = back.expect("frames again after the camera returned");
+    let f = back.unwrap_or_else(|| panic!("no frames after the camera returned; saw {seen:#?}"));
     assert_eq!((f.image.width, f.image.height), (64, 48), "configuration restored");
     assert!(cam.is_connected());
     let st = cam.stats();
@@ -282,12 +312,26 @@ fn several_fake_cameras_trigger_together() {
         c.arm(TriggerMode::Software).expect("arm");
     }
     let mut spreads = Vec::new();
+    let mut damaged = vec![0u64; cams.len()];
     for round in 0..5u64 {
         for c in &mut cams {
             c.trigger().expect("trigger");
         }
-        let frames: Vec<_> = cams.iter_mut().map(|c| c.grab(GRAB).expect("frame")).collect();
-        assert!(frames.iter().all(|f| f.sequence == round));
+        let mut frames = Vec::new();
+        for (c, d) in cams.iter_mut().zip(&mut damaged) {
+            let f = match c.grab(GRAB) {
+                Ok(f) => f,
+                // Re-shot alone: this round's spread then includes the re-trigger.
+                Err(e) if e.kind() == ErrorKind::Incomplete => {
+                    let (f, more) = shot(c);
+                    *d += 1 + more;
+                    f
+                }
+                Err(e) => panic!("frame: {e}"),
+            };
+            assert_eq!(f.sequence, round + *d, "frames numbered per camera, damaged ones included");
+            frames.push(f);
+        }
         let ts: Vec<u64> = frames.iter().map(|f| f.device_timestamp_ns.expect("timestamp")).collect();
         let spread = ts.iter().max().copied().unwrap_or(0) - ts.iter().min().copied().unwrap_or(0);
         spreads.push(spread);
@@ -315,10 +359,11 @@ fn loopback_trigger_to_frame_latency_and_rate() {
         let n: u32 = 30;
         let mut lat = Vec::new();
         let all = std::time::Instant::now();
+        let mut damaged = 0;
         for _ in 0..n {
             let t = std::time::Instant::now();
-            cam.trigger().expect("trigger");
-            let f = cam.grab(GRAB).expect("frame");
+            let (f, d) = shot(&mut cam);
+            damaged += d;
             lat.push(t.elapsed());
             assert_eq!((f.image.width, f.image.height), (w, h));
         }
@@ -326,7 +371,7 @@ fn loopback_trigger_to_frame_latency_and_rate() {
         lat.sort();
         let t = cam.transport_stats().expect("stats");
         eprintln!(
-            "figure: {sensor}->{out} {w}x{h}: {:.1} frames/s, trigger-to-frame median {:.2} ms, p95 {:.2} ms, max {:.2} ms; packets {} missing {} resent {}",
+            "figure: {sensor}->{out} {w}x{h}: {:.1} frames/s, trigger-to-frame median {:.2} ms, p95 {:.2} ms, max {:.2} ms; packets {} missing {} resent {}; damaged frames re-shot {damaged}",
             f64::from(n) / total.as_secs_f64(),
             lat[lat.len() / 2].as_secs_f64() * 1e3,
             lat[lat.len() * 95 / 100].as_secs_f64() * 1e3,

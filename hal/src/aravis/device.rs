@@ -353,7 +353,14 @@ impl Worker {
     fn with_link<T>(&mut self, op: impl FnOnce(&mut Self) -> Result<T, HalError>) -> Result<T, HalError> {
         if self.conn.is_none() {
             self.connect()?;
-            self.restore()?;
+            if let Err(e) = self.restore() {
+                // Half restored (say, the camera answered but arming timed out): drop the link
+                // so the next call starts over instead of running on an unarmed stream.
+                self.close_stream();
+                self.conn = None;
+                self.shared.connected.store(false, Ordering::SeqCst);
+                return Err(e);
+            }
             self.bump(|s| s.reconnects += 1);
         }
         let result = op(self);
