@@ -11,8 +11,9 @@ use wheat3dgs::pipeline::budget::{budget, BudgetOptions, BudgetReport, StageBudg
 use wheat3dgs::pipeline::ProcessOptions;
 use wheat3dgs::sim::Preset;
 
-/// Training steps of the test's pipeline run (short: `tiny` trains in seconds).
-const STEPS: u64 = 300;
+/// Training steps of the test's pipeline run (`tiny` trains 1 000 in about a minute; at 300 its
+/// heads of a few pixels are not reconstructed yet and stages c and d find almost none).
+const STEPS: u64 = 1000;
 
 fn tmp_root() -> &'static Path {
     static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();
@@ -108,12 +109,19 @@ fn ground_truth_model_heads_are_found_and_their_width_is_true() {
 
 /// Stages c and d run on the trained model: they find heads, every matched head is measured,
 /// and the figures are finite (their accuracy on `small` is the README's table, not a test).
+/// Measured on tiny seed 2, 1 000 steps: c (gt masks) 12 of 36 heads matched, precision 0.86
+/// (7 and 0.50 when training does not weight the detector's recall-oriented `masks/weight/`,
+/// so this guards them); d (detected masks, recall 0.06 on heads this small) 3 matched,
+/// precision 0.60. Guarded at c recall >= 0.25 and precision >= 0.6, d >= 2 matched.
 #[test]
 fn trained_model_stages_find_and_measure_heads() {
     let r = run();
-    for st in ["c_trained_gt_masks", "d_pipeline"] {
-        let s = stage(r, st, TraitMethod::Extent);
-        assert!(s.matched > 0 && s.heads >= s.matched, "{s:?}");
+    let c = stage(r, "c_trained_gt_masks", TraitMethod::Extent);
+    assert!(c.recall >= 0.25 && c.precision >= 0.6, "{c:?}");
+    let d = stage(r, "d_pipeline", TraitMethod::Extent);
+    assert!(d.matched >= 2, "{d:?}");
+    for s in [c, d] {
+        assert!(s.heads >= s.matched, "{s:?}");
         assert!(s.traits.iter().all(|t| t.mape.is_some_and(f64::is_finite)), "{s:?}");
     }
 }

@@ -448,12 +448,13 @@ fn cli_classical_detect_is_deterministic_and_scored() {
     let read_all = || {
         data.views
             .iter()
-            .map(|v| std::fs::read(ds.join("masks").join(format!("{}.json", v.name))).unwrap())
+            .flat_map(|v| ["masks", "masks/weight"].map(|d| ds.join(d).join(format!("{}.json", v.name))))
+            .map(|p| std::fs::read(p).unwrap())
             .collect::<Vec<_>>()
     };
     let first = read_all();
     run();
-    assert_eq!(first, read_all(), "same input, same masks bytes");
+    assert_eq!(first, read_all(), "same input, same masks and weight masks bytes");
     let total: usize = data
         .views
         .iter()
@@ -493,12 +494,50 @@ fn classical_detector_on_small_preset_meets_precision_and_recall() {
     )
     .unwrap();
     assert_eq!(Some(one), report.views[0].score);
+
+    // The recall-oriented set that weights training (`masks/weight/`): a superset of the
+    // instances' pixels that covers more of the heads' pixels.
+    let union = |vm: &ViewMasks| {
+        let mut u = vec![false; (vm.width * vm.height) as usize];
+        for inst in &vm.instances {
+            for (i, inside) in inst.segmentation.decode().unwrap().into_iter().enumerate() {
+                u[i] |= inside;
+            }
+        }
+        u
+    };
+    let (mut head_px, mut in_masks, mut in_weight, mut weight_px) = (0u64, 0u64, 0u64, 0u64);
+    for v in &data.views {
+        let masks = union(&data.masks(&v.name).unwrap().unwrap());
+        let weight = union(&data.weight_masks(&v.name).unwrap().expect("classical writes masks/weight/"));
+        let gt = union(&data.gt_masks(&v.name).unwrap().unwrap());
+        assert!(
+            masks.iter().zip(&weight).all(|(m, w)| !m || *w),
+            "{}: weight masks miss mask pixels",
+            v.name
+        );
+        for ((g, m), w) in gt.iter().zip(&masks).zip(&weight) {
+            head_px += u64::from(*g);
+            in_masks += u64::from(*g && *m);
+            in_weight += u64::from(*g && *w);
+            weight_px += u64::from(*w);
+        }
+    }
+    let (rm, rw) = (in_masks as f64 / head_px as f64, in_weight as f64 / head_px as f64);
+    let pw = in_weight as f64 / weight_px as f64;
+    eprintln!("head pixels covered: masks {rm:.3}, weight masks {rw:.3} (their precision {pw:.3})");
+    assert!(rw >= rm + WEIGHT_RECALL_GAIN_MIN, "weight masks cover {rw:.3} of head pixels, masks {rm:.3}");
+    assert!(pw >= WEIGHT_PRECISION_MIN, "weight masks' pixel precision {pw:.3}");
 }
 
 /// Thresholds of the classical detector on `small` seed 3 (measured values in the test's doc).
 const PRECISION_MIN: f64 = 0.74;
 const RECALL_MIN: f64 = 0.42;
 const IOU_MIN: f64 = 0.65;
+/// Head pixels the weight masks cover beyond the masks (measured on seed 3: 0.607 against 0.509,
+/// 0.633 of the weight masks' pixels on heads), and the least fraction of their pixels on heads.
+const WEIGHT_RECALL_GAIN_MIN: f64 = 0.05;
+const WEIGHT_PRECISION_MIN: f64 = 0.55;
 
 #[test]
 fn tiny_models_match_their_generator() {

@@ -14,6 +14,7 @@ use wheat3dgs::splat::train::{
 };
 use wheat3dgs::splat::vulkan::{DeviceSelector, VulkanContext};
 use wheat3dgs::store::dataset::Dataset;
+use wheat3dgs::store::masks::ViewMasks;
 
 /// The tiny dataset (seed 1), generated once per test run into cargo's temp folder for
 /// integration tests (rewritten each run; the simulator is byte-deterministic).
@@ -149,6 +150,26 @@ fn head_weighted_training_reads_the_view_masks_and_rejects_masks_of_another_size
     // Unweighted (the reference): masks are not read.
     let plain = open(&TrainConfig { head_weight: 1.0, ..cfg.clone() }).unwrap();
     assert_eq!(plain.head_weighted_views(), 0);
+    // The detector's recall-oriented masks (`masks/weight/`) replace a view's masks where
+    // present: an empty set there takes that view's head pixels out of the weighting, unless
+    // `weight_masks` is off.
+    let all = t.head_weighted_pixels();
+    let data = Dataset::open(&ds_dir).unwrap();
+    let view = data.masks("p1_c01").unwrap().unwrap();
+    let mut covered = vec![false; (view.width * view.height) as usize];
+    for inst in &view.instances {
+        for (i, inside) in inst.segmentation.decode().unwrap().into_iter().enumerate() {
+            covered[i] |= inside;
+        }
+    }
+    let of_view = covered.iter().filter(|&&c| c).count() as u64;
+    assert!(of_view > 0);
+    ViewMasks { instances: Vec::new(), ..view }.write(ds_dir.join("masks/weight/p1_c01.json")).unwrap();
+    let w = open(&cfg).unwrap();
+    assert_eq!((w.head_weighted_views(), w.head_weighted_pixels()), (30, all - of_view));
+    let off = open(&TrainConfig { weight_masks: false, ..cfg.clone() }).unwrap();
+    assert_eq!(off.head_weighted_pixels(), all);
+    std::fs::remove_dir_all(ds_dir.join("masks/weight")).unwrap();
     // A mask file of another size than its view: an error naming the file and the sizes.
     let path = ds_dir.join("masks/p1_c03.json");
     let text = std::fs::read_to_string(&path).unwrap().replacen("\"width\": 160", "\"width\": 161", 1);

@@ -184,6 +184,15 @@ pub trait Detector: Send {
     fn name(&self) -> &'static str;
     /// Detections by descending score, boxes in the image's pixels.
     fn detect(&mut self, img: &RgbImage) -> Result<Vec<Detection>, PerceiveError>;
+    /// [`Detector::detect`]'s detections and, when the detector has one, a recall-oriented
+    /// superset of them (down to a lower score, with masks) that only weights the training loss
+    /// (`masks/weight/<view>.json`); the default has none.
+    fn detect_with_weights(
+        &mut self,
+        img: &RgbImage,
+    ) -> Result<(Vec<Detection>, Option<Vec<Detection>>), PerceiveError> {
+        Ok((self.detect(img)?, None))
+    }
 }
 
 /// Turns detections into per-head masks.
@@ -361,27 +370,44 @@ pub fn detect_image(
     view: &str,
     img: &RgbImage,
 ) -> Result<(ViewMasks, ViewTimings), PerceiveError> {
+    let (vm, _, timings) = detect_image_with_weights(detector, segmenter, view, img)?;
+    Ok((vm, timings))
+}
+
+/// [`detect_image`], plus the detector's recall-oriented set ([`Detector::detect_with_weights`])
+/// as masks when it has one (detections without a mask are left out of it).
+pub fn detect_image_with_weights(
+    detector: &mut dyn Detector,
+    segmenter: &mut dyn Segmenter,
+    view: &str,
+    img: &RgbImage,
+) -> Result<(ViewMasks, Option<ViewMasks>, ViewTimings), PerceiveError> {
     let t0 = Instant::now();
-    let dets = detector.detect(img)?;
+    let (dets, weight) = detector.detect_with_weights(img)?;
     let t1 = Instant::now();
     let masks = segmenter.segment(img, &dets)?;
     let t2 = Instant::now();
     let (w, h) = img.dimensions();
-    let mut instances = Vec::with_capacity(dets.len());
-    for (d, m) in dets.iter().zip(&masks) {
-        let rle = m.to_rle(w, h);
-        if rle.area() == 0 {
-            continue;
+    let view_masks = |pairs: Vec<(f32, &LocalMask)>| {
+        let mut instances = Vec::with_capacity(pairs.len());
+        for (score, m) in pairs {
+            let rle = m.to_rle(w, h);
+            if rle.area() == 0 {
+                continue;
+            }
+            instances.push(Instance::from_rle(instances.len() as u32 + 1, rle, f64::from(score)));
         }
-        instances.push(Instance::from_rle(instances.len() as u32 + 1, rle, f64::from(d.score)));
-    }
-    let vm = ViewMasks { view: view.to_string(), width: w, height: h, instances };
+        ViewMasks { view: view.to_string(), width: w, height: h, instances }
+    };
+    let vm = view_masks(dets.iter().zip(&masks).map(|(d, m)| (d.score, m)).collect());
+    let weight =
+        weight.map(|ws| view_masks(ws.iter().filter_map(|d| Some((d.score, d.mask.as_ref()?))).collect()));
     let timings = ViewTimings {
         detect_s: (t1 - t0).as_secs_f64(),
         segment_s: (t2 - t1).as_secs_f64(),
         n_detections: dets.len(),
     };
-    Ok((vm, timings))
+    Ok((vm, weight, timings))
 }
 
 /// Time spent on one view.
@@ -414,7 +440,9 @@ pub struct DetectReport {
 }
 
 /// Runs detection and segmentation on every view of the dataset at `root`: writes
-/// `masks/<view>.json` (replacing earlier ones) and, with `cfg.overlay`, `masks/overlay/<view>.png`.
+/// `masks/<view>.json` (replacing earlier ones), the detector's recall-oriented set as
+/// `masks/weight/<view>.json` when it has one (removing an earlier one when not) and, with
+/// `cfg.overlay`, `masks/overlay/<view>.png`.
 /// Views are processed in the dataset's order, one after another (the ONNX sessions and the
 /// classical detector are parallel inside), so the output is deterministic.
 pub fn detect_dataset(root: &Path, cfg: &PerceiveConfig) -> Result<DetectReport, PerceiveError> {
@@ -427,8 +455,13 @@ pub fn detect_dataset(root: &Path, cfg: &PerceiveConfig) -> Result<DetectReport,
     let mut total: Option<MatchStats> = None;
     for v in &ds.views {
         let img = ds.load_image(&v.name)?;
-        let (vm, timings) = detect_image(detector.as_mut(), segmenter.as_mut(), &v.name, &img)?;
+        let (vm, weight, timings) =
+            detect_image_with_weights(detector.as_mut(), segmenter.as_mut(), &v.name, &img)?;
         writer.write_masks(&vm)?;
+        match &weight {
+            Some(wm) => writer.write_weight_masks(wm)?,
+            None => writer.remove_weight_masks(&v.name)?,
+        }
         if cfg.overlay {
             let path = root.join("masks/overlay").join(format!("{}.png", v.name));
             overlay::write_overlay(&path, &img, &vm)?;

@@ -11,7 +11,7 @@
 //! # Stages and what they write
 //! | stage      | writes                                                                 |
 //! |------------|------------------------------------------------------------------------|
-//! | `detect`   | `DATASET/masks/<view>.json` (+ overlays), `detect.json`                |
+//! | `detect`   | `DATASET/masks/<view>.json` (+ overlays, + `masks/weight/` from the classical detector: the set that weights training), `detect.json` |
 //! | `train`    | `train/gaussians.ply`, `train/metrics.json`, `train/renders/<view>.png`|
 //! | `segment`  | `gaussians.ply` (+ `instance`), `heads/<id>.ply`, `instance_masks/`, `segmentation.{csv,json}` |
 //! | `traits`   | `heads.csv`, `rows.csv`                                                |
@@ -608,6 +608,11 @@ impl Run<'_> {
         for rel in manifest::files_in(&self.ds.root, "masks", "json")? {
             outs.push((Root::Dataset, rel));
         }
+        for rel in
+            manifest::files_in(&self.ds.root, wheat3dgs_core::store::dataset::WEIGHT_MASKS_DIR, "json")?
+        {
+            outs.push((Root::Dataset, rel));
+        }
         for rel in manifest::files_in(&self.ds.root, "masks", "png")? {
             outs.push((Root::Dataset, rel));
         }
@@ -618,7 +623,12 @@ impl Run<'_> {
         let dir = self.out.join("train");
         let steps = self.opts.train.steps;
         let every = (steps / 10).max(1);
-        let m = train::train(&self.ds.root, &dir, &self.opts.train, self.opts.backend, |s| {
+        // The detector's recall-oriented masks weight the loss when it ran; reused masks weight
+        // by themselves (a `masks/weight/` of an earlier detection would not match them).
+        let reused = matches!(read_json(self.out.join("detect.json"))?, DetectRecord::Reused { .. });
+        let cfg =
+            TrainConfig { weight_masks: self.opts.train.weight_masks && !reused, ..self.opts.train.clone() };
+        let m = train::train(&self.ds.root, &dir, &cfg, self.opts.backend, |s| {
             if s.step % every == 0 || s.step == steps {
                 tracing::info!(step = s.step, steps, loss = s.loss, gaussians = s.gaussians, "training");
             }

@@ -8,6 +8,8 @@
 //! transforms.json                the same cameras, nerfstudio convention
 //! plot.json                      PlotInfo
 //! masks/<view>.json              ViewMasks (detections)
+//! masks/weight/<view>.json       ViewMasks (the classical detector's recall-oriented superset,
+//!                                weights the training loss only)
 //! gt/masks/<view>.json           ViewMasks (simulator ground truth, id = head id)
 //! gt/heads.csv                   HeadRecord table
 //! gt/heads/<id>.ply              binary little-endian PLY, float x y z, metres
@@ -40,6 +42,9 @@ use super::masks::{Instance, Rle, ViewMasks};
 use super::plot::PlotInfo;
 pub use super::ply::{read_ply_points, write_ply_points};
 use crate::geometry::colmap::{read_model, ColmapModel, Point3D};
+
+/// Where the detector's recall-oriented instances go ([`Dataset::weight_masks`]).
+pub const WEIGHT_MASKS_DIR: &str = "masks/weight";
 use crate::geometry::nerfstudio::write_transforms;
 use crate::geometry::View;
 
@@ -121,6 +126,25 @@ impl DatasetWriter {
     pub fn write_masks(&self, masks: &ViewMasks) -> Result<()> {
         check_view_name(&self.root, &masks.view)?;
         masks.write(self.root.join("masks").join(format!("{}.json", masks.view)))
+    }
+
+    /// Writes `masks/weight/<view>.json` (validated): the detector's recall-oriented
+    /// instances that weight the training loss ([`Dataset::weight_masks`]).
+    pub fn write_weight_masks(&self, masks: &ViewMasks) -> Result<()> {
+        check_view_name(&self.root, &masks.view)?;
+        masks.write(self.root.join(WEIGHT_MASKS_DIR).join(format!("{}.json", masks.view)))
+    }
+
+    /// Removes `masks/weight/<view>.json` if present, so a detector without a recall-oriented
+    /// set does not leave an earlier detector's behind.
+    pub fn remove_weight_masks(&self, view: &str) -> Result<()> {
+        check_view_name(&self.root, view)?;
+        let path = self.root.join(WEIGHT_MASKS_DIR).join(format!("{view}.json"));
+        match std::fs::remove_file(&path) {
+            Ok(()) => Ok(()),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
+            Err(e) => Err(StoreError::io(&path, "cannot remove stale weight masks", e)),
+        }
     }
 
     /// Writes `gt/masks/<view>.json` (validated).
@@ -309,6 +333,13 @@ impl Dataset {
             instances.push(Instance::from_rle(nnn + 1, rle, 1.0));
         }
         Ok(Some(ViewMasks { view: view.to_string(), width: k.width, height: k.height, instances }))
+    }
+
+    /// The detector's recall-oriented instances of `view` (`masks/weight/<view>.json`, written
+    /// by the classical detector: a superset of `masks/<view>.json` down to a lower region
+    /// score), which weight the training loss; `None` when absent.
+    pub fn weight_masks(&self, view: &str) -> Result<Option<ViewMasks>> {
+        self.read_view_masks(WEIGHT_MASKS_DIR, view)
     }
 
     /// Ground-truth masks of `view` (`gt/masks/<view>.json`), `None` when absent.

@@ -38,6 +38,15 @@
 //!    IoU fell from 0.714 to 0.691: the grown pixels reach the tips but also some leaf beyond
 //!    them. Tried there and not kept: growth in every direction (length -0.8 %, width +2.9 %,
 //!    volume +8.2 %), within the band only (width +2.5 %, volume +7.3 %), 6 steps (MAPEs worse).
+//! 6. **Weight set** ([`Detector::detect_with_weights`], written as `masks/weight/<view>.json`):
+//!    the instances of step 5 plus the candidates step 4 would also keep down to a region score
+//!    of `weight_min_score` (0.1), on the pixels the grown instances left free. It only weights
+//!    the training loss (`pipeline.head_weight`): a head the model does not reconstruct cannot
+//!    be found in 3D, and on `small` seed 5 a model weighted with the ground-truth masks left
+//!    8 of 120 heads without Gaussians against 20 with the detector's masks, whose instances
+//!    cover 0.58 of the head pixels (0.62 of the head-views by more than 30 %); this set covers
+//!    0.68 (0.80) at a pixel precision of 0.65 (0.73). Segmenting from it instead was tried and
+//!    not kept: precision 0.84 -> 0.77 (min score 0.25) or 0.69 (0.1) at the same recall.
 //!
 //! Fitting (`scripts/fit_classical.py`, scikit-learn; needs only annotated images in the dataset
 //! layout): pixel samples are every pixel of a required head and four times as many background
@@ -117,6 +126,10 @@ pub struct ClassicalConfig {
     pub grow_px: u32,
     /// Probability a pixel needs to be grown into (in (0, 1)).
     pub grow_level: f32,
+    /// Step 6: candidates scoring at least this (and below `min_score`) that step 4 would keep
+    /// join the instances in the recall-oriented set that weights the training loss
+    /// (`masks/weight/`); in `[0, min_score]`.
+    pub weight_min_score: f32,
 }
 
 impl Default for ClassicalConfig {
@@ -133,6 +146,7 @@ impl Default for ClassicalConfig {
             min_score: 0.5,
             grow_px: 3,
             grow_level: 0.3,
+            weight_min_score: 0.1,
         }
     }
 }
@@ -159,6 +173,12 @@ impl ClassicalConfig {
             if !(0.0..1.0).contains(&v) {
                 return Err(format!("classical.{k} must be in [0, 1), found {v}"));
             }
+        }
+        if !(self.weight_min_score >= 0.0 && self.weight_min_score <= self.min_score) {
+            return Err(format!(
+                "classical.weight_min_score must be in [0, classical.min_score = {}], found {}",
+                self.min_score, self.weight_min_score
+            ));
         }
         if !(self.grow_level > 0.0 && self.grow_level < 1.0) {
             return Err(format!("classical.grow_level must be in (0, 1), found {}", self.grow_level));
@@ -643,12 +663,9 @@ impl ClassicalDetector {
     }
 }
 
-impl Detector for ClassicalDetector {
-    fn name(&self) -> &'static str {
-        "classical"
-    }
-
-    fn detect(&mut self, img: &RgbImage) -> Result<Vec<Detection>, PerceiveError> {
+impl ClassicalDetector {
+    /// Steps 0-5, and with `weights` step 6: `(instances, recall-oriented superset)`.
+    fn run(&self, img: &RgbImage, weights: bool) -> (Vec<Detection>, Option<Vec<Detection>>) {
         let c = &self.cfg;
         let region = self.model.region.as_ref().expect("checked in ClassicalDetector::new");
         let (fw, fh) = img.dimensions();
@@ -657,6 +674,7 @@ impl Detector for ClassicalDetector {
         let a = analyse(&self.model.pixel, work, c);
         let (w, h) = (a.features.w, a.features.h);
         let (scale, min_px) = area_scale(c, w);
+        let lowest = if weights { c.weight_min_score.min(c.min_score) } else { c.min_score };
         let scored: Vec<(Candidate, f32)> = a
             .candidates
             .into_par_iter()
@@ -665,29 +683,68 @@ impl Detector for ClassicalDetector {
                 let s = region.prob(&x);
                 (cand, s)
             })
-            .filter(|(_, s)| *s >= c.min_score)
+            .filter(|(_, s)| *s >= lowest)
             .collect();
+        // Selection is best first, so the instances at or above `min_score` are the same
+        // whether or not the weaker candidates take part.
         let mut kept = select(scored, w * h, c.max_overlap, min_px);
+        let weak = kept.split_off(kept.iter().position(|(_, s)| *s < c.min_score).unwrap_or(kept.len()));
         grow(&mut kept, &a.prob, w, h, c.grow_level, c.grow_px);
-        let mut dets: Vec<Detection> = kept
-            .into_par_iter()
-            .filter_map(|(pixels, score)| {
-                let m = local_mask(&pixels, w);
-                let m = if reduced.is_some() { upsample_mask(&m, (w as u32, h as u32), (fw, fh)) } else { m };
-                if m.area() == 0 {
-                    return None;
+        let to_dets = |set: Vec<(Vec<usize>, f32)>| {
+            let mut dets: Vec<Detection> = set
+                .into_par_iter()
+                .filter_map(|(pixels, score)| {
+                    let m = local_mask(&pixels, w);
+                    let m =
+                        if reduced.is_some() { upsample_mask(&m, (w as u32, h as u32), (fw, fh)) } else { m };
+                    if m.area() == 0 {
+                        return None;
+                    }
+                    let bbox = BBox::new(m.x as f32, m.y as f32, (m.x + m.w) as f32, (m.y + m.h) as f32);
+                    Some(Detection { bbox, score, class: 0, mask: Some(m) })
+                })
+                .collect();
+            dets.sort_by(|a, b| {
+                b.score
+                    .total_cmp(&a.score)
+                    .then(a.bbox.y0.total_cmp(&b.bbox.y0))
+                    .then(a.bbox.x0.total_cmp(&b.bbox.x0))
+            });
+            dets
+        };
+        let weight = weights.then(|| {
+            // Step 6: the grown instances and the weaker candidates' pixels they left free.
+            let mut claimed = vec![false; w * h];
+            for (pixels, _) in &kept {
+                for &i in pixels {
+                    claimed[i] = true;
                 }
-                let bbox = BBox::new(m.x as f32, m.y as f32, (m.x + m.w) as f32, (m.y + m.h) as f32);
-                Some(Detection { bbox, score, class: 0, mask: Some(m) })
-            })
-            .collect();
-        dets.sort_by(|a, b| {
-            b.score
-                .total_cmp(&a.score)
-                .then(a.bbox.y0.total_cmp(&b.bbox.y0))
-                .then(a.bbox.x0.total_cmp(&b.bbox.x0))
+            }
+            let mut set = kept.clone();
+            set.extend(weak.into_iter().filter_map(|(pixels, s)| {
+                let free: Vec<usize> = pixels.into_iter().filter(|&i| !claimed[i]).collect();
+                (free.len() >= min_px).then_some((free, s))
+            }));
+            to_dets(set)
         });
-        Ok(dets)
+        (to_dets(kept), weight)
+    }
+}
+
+impl Detector for ClassicalDetector {
+    fn name(&self) -> &'static str {
+        "classical"
+    }
+
+    fn detect(&mut self, img: &RgbImage) -> Result<Vec<Detection>, PerceiveError> {
+        Ok(self.run(img, false).0)
+    }
+
+    fn detect_with_weights(
+        &mut self,
+        img: &RgbImage,
+    ) -> Result<(Vec<Detection>, Option<Vec<Detection>>), PerceiveError> {
+        Ok(self.run(img, true))
     }
 }
 
@@ -1183,6 +1240,11 @@ mod tests {
         assert!(c.validate().unwrap_err().contains("classical.max_overlap"));
         let c = ClassicalConfig { grow_level: 0.0, ..Default::default() };
         assert!(c.validate().unwrap_err().contains("classical.grow_level"));
+        let c = ClassicalConfig { weight_min_score: 0.6, ..Default::default() };
+        assert!(c.validate().unwrap_err().contains("classical.weight_min_score"));
+        let c = ClassicalConfig { weight_min_score: -0.1, ..Default::default() };
+        assert!(c.validate().unwrap_err().contains("classical.weight_min_score"));
+        assert!(ClassicalConfig { weight_min_score: 0.5, ..Default::default() }.validate().is_ok());
         let c = ClassicalConfig { split_min_peak: f32::NAN, ..Default::default() };
         assert!(c.validate().unwrap_err().contains("classical.split_min_peak"));
     }

@@ -124,6 +124,9 @@ pub struct TrainConfig {
     /// Factor of the loss gradient inside the views' head masks (`masks/<view>.json`, see
     /// [`super::weights`]); 1 = the reference's unweighted loss.
     pub head_weight: f32,
+    /// Weight with the detector's recall-oriented masks (`masks/weight/<view>.json`) where a
+    /// view has them, else with `masks/<view>.json` (true); false: `masks/` only.
+    pub weight_masks: bool,
     /// Initial points of a dataset without sparse points: seeded random in the plot bounds
     /// (the reference) or plane-sweep stereo on the calibrated views.
     pub no_points_init: super::init::NoPointsInit,
@@ -156,6 +159,7 @@ impl TrainConfig {
             render: RenderOptions::default(),
             scene_extent: None,
             head_weight: 1.0,
+            weight_masks: true,
             no_points_init: super::init::NoPointsInit::Random,
         }
     }

@@ -256,7 +256,7 @@ impl<B: Backend> Trainer<B> {
         split_rng.set_stream(SPLIT_STREAM);
         let cache = ImageCache::new(dataset.views.len(), config.image_cache_bytes);
         let peak_backend_bytes = backend.memory_bytes();
-        let head_masks = head_masks(&dataset, &cameras, &train_views, config.head_weight)?;
+        let head_masks = head_masks(&dataset, &cameras, &train_views, &config)?;
         Ok(Self {
             dataset,
             config,
@@ -298,6 +298,11 @@ impl<B: Backend> Trainer<B> {
     /// Training views whose loss is head-weighted (they have masks and `head_weight != 1`).
     pub fn head_weighted_views(&self) -> usize {
         self.head_masks.iter().flatten().count()
+    }
+
+    /// Pixels whose loss is head-weighted, summed over the training views.
+    pub fn head_weighted_pixels(&self) -> u64 {
+        self.head_masks.iter().flatten().map(|m| m.count()).sum()
     }
 
     /// Steps done so far.
@@ -644,21 +649,28 @@ pub fn train_on(
     }
 }
 
-/// The head masks of the training views (`masks/<view>.json`) when `head_weight != 1`; views
-/// without masks train unweighted. A mask file of another size than its view is an error.
+/// The head masks of the training views when `head_weight != 1`: `masks/weight/<view>.json`
+/// where present and `config.weight_masks`, else `masks/<view>.json`; views without either
+/// train unweighted. A mask file of another size than its view is an error.
 fn head_masks(
     ds: &Dataset,
     cameras: &[SplatCamera],
     train_views: &[usize],
-    head_weight: f32,
+    config: &TrainConfig,
 ) -> Result<Vec<Option<std::sync::Arc<weights::HeadMask>>>, TrainError> {
     let mut out = vec![None; ds.views.len()];
-    if head_weight == 1.0 {
+    if config.head_weight == 1.0 {
         return Ok(out);
     }
     for &i in train_views {
         let view = &ds.views[i].name;
-        let Some(vm) = ds.masks(view)? else { continue };
+        let weight = if config.weight_masks { ds.weight_masks(view)? } else { None };
+        let Some(vm) = (match weight {
+            Some(w) => Some(w),
+            None => ds.masks(view)?,
+        }) else {
+            continue;
+        };
         let (w, h) = (cameras[i].width, cameras[i].height);
         let m = weights::HeadMask::from_view_masks(&vm, w, h).ok_or_else(|| TrainError::HeadMasks {
             view: view.clone(),
