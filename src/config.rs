@@ -317,6 +317,9 @@ pub struct MqttConfig {
     /// File holding the MQTT password; default `$CREDENTIALS_DIRECTORY/mqtt-password` (systemd
     /// `LoadCredential=`) when that exists.
     pub password_file: Option<PathBuf>,
+    /// Largest `cmd/scan` payload taken, bytes (default 64 KiB, at most 16 MiB); larger ones
+    /// are rejected with a `command_rejected` event.
+    pub max_command_bytes: usize,
 }
 
 impl Default for MqttConfig {
@@ -328,6 +331,7 @@ impl Default for MqttConfig {
             keepalive_s: 30,
             username: None,
             password_file: None,
+            max_command_bytes: 64 * 1024,
         }
     }
 }
@@ -382,7 +386,14 @@ impl Config {
             if let Some(l) = line {
                 message = format!("{message} (line {l})");
             }
-            ConfigIssue { path: if path == "." { String::new() } else { path }, message }
+            // Errors of the TOML syntax itself (an integer beyond i64, a bad string) come
+            // without a serde path: name the key from the text at the error instead.
+            let path = match (path.as_str(), inner.span()) {
+                (".", Some(span)) | ("", Some(span)) => key_path_at(text, span.start).unwrap_or_default(),
+                (".", None) => String::new(),
+                _ => path,
+            };
+            ConfigIssue { path, message }
         })
     }
 
@@ -586,13 +597,29 @@ impl Config {
         }
 
         let mq = &self.mqtt;
-        if !(mq.url.starts_with("mqtt://") || mq.url.starts_with("mqtts://")) {
+        let shown_url = crate::publish::broker::redact_userinfo(&mq.url);
+        if shown_url != mq.url {
+            push(
+                "mqtt.url".into(),
+                format!(
+                    "credentials do not belong in the URL ({shown_url:?}): set mqtt.username and mqtt.password_file"
+                ),
+            );
+        } else if !(mq.url.starts_with("mqtt://") || mq.url.starts_with("mqtts://")) {
             push("mqtt.url".into(), format!("expected mqtt://host:port, found {:?}", mq.url));
         }
         if mq.prefix.is_empty() || mq.prefix.contains('#') || mq.prefix.contains('+') {
             push(
                 "mqtt.prefix".into(),
                 format!("must be a non-empty topic without wildcards, found {:?}", mq.prefix),
+            );
+        }
+
+        let limit = crate::publish::client::MAX_COMMAND_BYTES_LIMIT;
+        if !(1..=limit).contains(&mq.max_command_bytes) {
+            push(
+                "mqtt.max_command_bytes".into(),
+                format!("must be 1..={limit}, found {}", mq.max_command_bytes),
             );
         }
 
@@ -611,8 +638,45 @@ impl Config {
         if mq.username.as_deref().is_some_and(str::is_empty) {
             push("mqtt.username".into(), "must not be empty (leave it out for anonymous access)".into());
         }
+        // A referenced file that cannot be read is a configuration error found now, not a
+        // daemon that fails at every start (its contents are never shown).
+        if let Some(f) = &mq.password_file {
+            match std::fs::read(f) {
+                Err(e) => push("mqtt.password_file".into(), format!("cannot read {}: {e}", f.display())),
+                Ok(b) if b.iter().all(|c| c.is_ascii_whitespace()) => {
+                    push("mqtt.password_file".into(), format!("{} is empty", f.display()))
+                }
+                Ok(_) if mq.username.is_none() => {
+                    push("mqtt.username".into(), "required when mqtt.password_file is set".into())
+                }
+                Ok(_) => {}
+            }
+        }
         v
     }
+}
+
+/// The dotted key path of the `key = value` line holding byte `offset` of a TOML `text`
+/// (`pipeline.steps`), from the `[table]` / `[[array]]` header above it; `None` off such a line.
+fn key_path_at(text: &str, offset: usize) -> Option<String> {
+    let offset = offset.min(text.len());
+    let line_start = text[..offset].rfind('\n').map_or(0, |i| i + 1);
+    let line = text[line_start..].lines().next().unwrap_or_default();
+    let (key, _) = line.split_once('=')?;
+    let key = key.trim().trim_matches('"');
+    if key.is_empty() || key.starts_with('#') || key.starts_with('[') {
+        return None;
+    }
+    let table = text[..line_start].lines().rev().find_map(|l| {
+        let l = l.trim();
+        let inner = l.strip_prefix("[[").and_then(|r| r.split_once("]]")).map(|(t, _)| t);
+        let inner = inner.or_else(|| l.strip_prefix('[').and_then(|r| r.split_once(']')).map(|(t, _)| t));
+        inner.map(|t| t.trim().to_string())
+    });
+    Some(match table {
+        Some(t) if !t.is_empty() => format!("{t}.{key}"),
+        _ => key.to_string(),
+    })
 }
 
 fn validate_intrinsics(p: &str, k: &Intrinsics, push: &mut impl FnMut(String, String)) {

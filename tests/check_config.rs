@@ -139,6 +139,26 @@ fn unknown_keys_and_wrong_types_name_the_key_and_line() {
     assert!(out.contains("rig.cameras[0].intrinsics.fx"), "{out}");
 }
 
+/// Guards issue 17: an integer too large for its key (beyond u32, beyond TOML's i64, negative
+/// for an unsigned key) names the key path like every other config error.
+#[test]
+fn integers_out_of_range_name_their_key_path() {
+    for (from, to, key) in [
+        ("steps = 2000", "steps = 5000000000", "pipeline.steps"),
+        ("steps = 2000", "steps = 99999999999999999999", "pipeline.steps"),
+        ("keepalive_s = 30", "keepalive_s = 99999999999999999999", "mqtt.keepalive_s"),
+        ("keepalive_s = 30", "keepalive_s = -1", "mqtt.keepalive_s"),
+        ("timeout_ms = 2000", "timeout_ms = 1e99", "capture.timeout_ms"),
+    ] {
+        let text = demo();
+        assert!(text.contains(from), "fixture lost {from:?}");
+        let (code, out, err) = run(&text.replacen(from, to, 1));
+        assert_eq!(code, 2, "{to}: {out}{err}");
+        assert_eq!(out.lines().count(), 1, "{out}");
+        assert!(out.contains(&format!(": {key}: ")), "{to}: expected {key} in {out}");
+    }
+}
+
 #[test]
 fn unreadable_and_malformed_files() {
     let (code, out, _) = run_file(Path::new("/nonexistent/wheatd.toml"));
@@ -147,4 +167,38 @@ fn unreadable_and_malformed_files() {
     let (code, out, _) = run("[rig\nid = 1");
     assert_eq!(code, 2);
     assert_eq!(out.lines().count(), 1, "{out}");
+}
+
+/// Guards issue 17's password leak and restart loop: a password in `mqtt.url` is refused
+/// (pointing at `mqtt.password_file`) without being echoed, and a `password_file` that is
+/// missing or empty is an error found by `check-config`, not by the daemon at every start.
+#[test]
+fn credentials_in_the_url_and_missing_password_files_are_config_errors() {
+    let url = "url = \"mqtt://127.0.0.1:1883\"";
+    let text = demo().replacen(url, "url = \"mqtt://rig:s3cret@127.0.0.1:1883\"", 1);
+    let (code, out, err) = run(&text);
+    assert_eq!(code, 2, "{out}{err}");
+    assert!(out.contains("mqtt.url") && out.contains("mqtt.password_file"), "{out}");
+    assert!(!out.contains("s3cret") && !err.contains("s3cret"), "the password is never shown: {out}{err}");
+
+    let dir = tempfile::tempdir().unwrap();
+    let pw = dir.path().join("mqtt-password");
+    let with_file = |extra: &str| demo().replacen(url, &format!("{url}\nusername = \"rig\"\n{extra}"), 1);
+    let text = with_file(&format!("password_file = {:?}", pw.to_str().unwrap()));
+    let (code, out, _) = run(&text);
+    assert_eq!(code, 2, "{out}");
+    let line = out.lines().find(|l| l.contains("mqtt.password_file")).unwrap_or_else(|| panic!("{out}"));
+    assert!(line.contains("cannot read") && line.contains("mqtt-password"), "{line}");
+    std::fs::write(&pw, "\n").unwrap();
+    let (code, out, _) = run(&text);
+    assert_eq!(code, 2, "{out}");
+    assert!(out.contains("mqtt.password_file") && out.contains("is empty"), "{out}");
+    std::fs::write(&pw, "s3cret\n").unwrap();
+    let (code, out, err) = run(&text);
+    assert_eq!(code, 0, "{out}{err}");
+    assert!(!out.contains("s3cret"), "{out}");
+    let no_user = demo().replacen(url, &format!("{url}\npassword_file = {:?}", pw.to_str().unwrap()), 1);
+    let (code, out, _) = run(&no_user);
+    assert_eq!(code, 2, "{out}");
+    assert!(out.contains("mqtt.username") && out.contains("required"), "{out}");
 }

@@ -124,3 +124,33 @@ fn the_configured_log_level_is_applied_when_rust_log_is_unset() {
     assert!(!error.contains(" INFO ") && !error.contains(" WARN "), "error level hides them: {error}");
     assert!(error.lines().any(|l| l.starts_with("error: ")), "the one-line error stays: {error}");
 }
+
+/// Guards issue 17's restart loop and password leak at start-up: configuration errors the
+/// daemon finds when it starts exit 2 (the unit's `RestartPreventExitStatus=2`), a password
+/// file deleted after `check-config` included, and a URL with a password (`--mqtt`) is refused
+/// without the password in the error line.
+#[test]
+fn start_up_config_errors_exit_2_and_never_show_the_password() {
+    let dir = tempfile::tempdir().unwrap();
+    let pw = dir.path().join("pw");
+    let extra = format!("[mqtt]\nusername = \"rig\"\npassword_file = {:?}\n", pw.to_str().unwrap());
+    let config = write_config(dir.path(), "mqtt://127.0.0.1:1", "");
+    // The simulated config has its own [mqtt] table: add the keys to it.
+    let text = std::fs::read_to_string(&config).unwrap();
+    let text = text.replacen("[mqtt]\n", &extra, 1);
+    std::fs::write(&config, &text).unwrap();
+    let out = wheatd().args(["run", "--config"]).arg(&config).output().unwrap();
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{e}");
+    assert!(e.contains("mqtt.password_file") && e.contains("cannot read"), "{e}");
+
+    std::fs::write(&pw, "s3cret\n").unwrap();
+    let out = wheatd()
+        .args(["run", "--mqtt", "mqtt://rig:s3cret@127.0.0.1:1", "--config"])
+        .arg(&config)
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{e}");
+    assert!(e.contains("mqtt.password_file") && !e.contains("s3cret"), "{e}");
+}

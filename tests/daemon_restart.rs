@@ -147,7 +147,12 @@ fn broker_down_before_the_summary_then_back_delivers_it_once() {
         count(&db, "SELECT count(*) FROM plot_scans WHERE status = 'published'") == 1
     });
     let outbox = rusqlite::Connection::open(dir.path().join("store/state/outbox.sqlite")).unwrap();
-    assert_eq!(count(&outbox, "SELECT count(*) FROM outbox"), 1, "waiting for the broker");
+    let summaries = "SELECT count(*) FROM outbox WHERE topic LIKE '%/summary'";
+    assert_eq!(count(&outbox, summaries), 1, "waiting for the broker");
+    // The night's record (scan_finished) waits too, rather than being lost (issue 17).
+    wait_for("scan_finished in the outbox", WAIT, || {
+        count(&outbox, "SELECT count(*) FROM outbox WHERE topic LIKE '%/events' AND CAST(payload AS TEXT) LIKE '%scan_finished%'") == 1
+    });
 
     let _broker2 = Broker::start_on(port);
     let rec2 = Recorder::start(port);

@@ -6,7 +6,7 @@
 //! bounded by [`WAIT`]; the waits are failure bounds, not timing assertions. Needs the Debian
 //! packages `mosquitto` and `mosquitto-clients` (`.ci/test` installs them).
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::Duration;
@@ -192,15 +192,30 @@ fn summary(scan_id: &str, plot_id: &str) -> PlotSummary {
 
 fn mosquitto_pub(port: u16, topic: &str, payload: &[u8], retain: bool) {
     let mut cmd = Command::new("mosquitto_pub");
-    cmd.args(["-h", "127.0.0.1", "-p", &port.to_string(), "-q", "1", "-t", topic, "-s"]);
+    // An empty payload (`-n`) clears a retained message; `-s` takes it from stdin.
+    let from = if payload.is_empty() { "-n" } else { "-s" };
+    cmd.args(["-h", "127.0.0.1", "-p", &port.to_string(), "-q", "1", "-t", topic, from]);
     if retain {
         cmd.arg("-r");
     }
-    let mut child = cmd.stdin(Stdio::piped()).spawn().expect("mosquitto_pub (package mosquitto-clients)");
+    let mut child = cmd
+        .stdin(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("mosquitto_pub (package mosquitto-clients)");
     use std::io::Write;
-    child.stdin.take().unwrap().write_all(payload).unwrap();
-    let status = child.wait().unwrap();
-    assert!(status.success(), "mosquitto_pub exited with {status}");
+    let mut stdin = child.stdin.take().unwrap();
+    if !payload.is_empty() {
+        stdin.write_all(payload).unwrap();
+    }
+    drop(stdin);
+    let out = child.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "mosquitto_pub exited with {}: {}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
 }
 
 /// The first message on `topic` as `mosquitto_sub` prints it: (retain, qos, payload).
@@ -455,7 +470,7 @@ async fn state_is_latest_wins_events_and_stats_are_best_effort_and_not_retained(
     let mut bad = StatePayload::new(Phase::Idle);
     bad.progress = 2.0;
     assert!(p.publish_state(bad).is_err(), "progress outside 0..1");
-    p.publish_event(EventPayload::new("camera_lost", Severity::Error, "camera 3 timed out")).unwrap();
+    p.publish_event(EventPayload::new("retry", Severity::Warning, "camera 3 timed out")).unwrap();
     wait_link(&p, "event dropped while offline", |l| l.events_dropped >= 1).await;
 
     let _broker = Broker::start_on(port);
@@ -498,6 +513,92 @@ async fn state_is_latest_wins_events_and_stats_are_best_effort_and_not_retained(
         "{retained:?}"
     );
     assert!(retained.iter().any(|m| m.topic.ends_with("/status") && m.text() == "online"));
+    p.shutdown().await.unwrap();
+}
+
+/// Guards issue 17: a command larger than `mqtt.max_command_bytes` (1 MB, live and retained)
+/// is rejected with a `command_rejected` event and never costs the connection: no reconnect,
+/// and a valid command still arrives over the same connection, after a restart too.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn oversized_commands_are_rejected_and_never_cost_the_connection() {
+    let broker = Broker::start();
+    let dir = tempfile::tempdir().unwrap();
+    let outbox = dir.path().join("outbox.sqlite");
+    let events = format!("wheat3dgs/{RIG}/events");
+    let cmd = format!("wheat3dgs/{RIG}/cmd/scan");
+    let mut obs = Observer::connect(broker.port, &events).await;
+    let big = format!("{{\"plot\": \"{}\"}}", "x".repeat(1_000_000));
+    let rejected = |v: &serde_json::Value| {
+        v["kind"] == "command_rejected"
+            && v["message"].as_str().unwrap().contains(&format!("{} bytes", big.len()))
+            && v["message"].as_str().unwrap().contains("mqtt.max_command_bytes = 65536")
+    };
+    for retained in [false, true] {
+        let (p, mut cmds) = Publisher::start(options(&broker.url(), &outbox)).unwrap();
+        wait_link(&p, "subscribed", |l| l.subscribed).await;
+        if !retained {
+            mosquitto_pub(broker.port, &cmd, big.as_bytes(), false);
+            let v = obs.next_on(&events).await.json();
+            assert!(rejected(&v), "{v}");
+            // Left retained on the broker: the next publisher gets it at its subscription.
+            mosquitto_pub(broker.port, &cmd, big.as_bytes(), true);
+            let v = obs.next_on(&events).await.json();
+            assert!(rejected(&v), "{v}");
+        } else {
+            let v = obs.next_on(&events).await.json();
+            assert!(rejected(&v), "the retained one, at subscription: {v}");
+        }
+        mosquitto_pub(broker.port, &cmd, br#"{"plot": "plot_1"}"#, false);
+        let next = tokio::time::timeout(WAIT, cmds.recv()).await.unwrap().unwrap();
+        assert_eq!(next.plot.as_deref(), Some("plot_1"));
+        let link = p.link().borrow().clone();
+        assert!(link.connected && link.connects == 1, "the connection stayed: {link:?}");
+        p.shutdown().await.unwrap();
+    }
+    mosquitto_pub(broker.port, &cmd, b"", true);
+}
+
+/// Guards issue 17: the events that are part of a night's record (`scan_finished`,
+/// `scan_failed`, `camera_lost`, `disk_low`) wait in the outbox while the broker is down and
+/// arrive once it is back, each with a `msg_id`; best-effort kinds are still dropped.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn recorded_events_wait_in_the_outbox_while_the_broker_is_down() {
+    let port = free_port();
+    let dir = tempfile::tempdir().unwrap();
+    let outbox = dir.path().join("outbox.sqlite");
+    let mut opts = options(&format!("mqtt://127.0.0.1:{port}"), &outbox);
+    // After the first failed attempt the next one is 2 s away: time for the observer to
+    // subscribe before the publisher reconnects and drains (events are not retained).
+    opts.reconnect_min = Duration::from_secs(2);
+    opts.reconnect_max = Duration::from_secs(2);
+    let (p, _cmds) = Publisher::start(opts).unwrap();
+    let recorded = ["scan_finished", "scan_failed", "camera_lost", "disk_low"];
+    for kind in recorded {
+        p.publish_event(EventPayload::new(kind, Severity::Warning, format!("{kind} while offline"))).unwrap();
+    }
+    p.publish_event(EventPayload::new("retry", Severity::Info, "best effort")).unwrap();
+    let link = wait_link(&p, "stored while offline", |l| l.outbox_len == 4 && l.events_dropped == 1).await;
+    assert!(!link.connected, "{link:?}");
+    let waiting = Outbox::open(&outbox).unwrap().pending(10).unwrap();
+    assert!(waiting.iter().all(|e| e.topic == format!("wheat3dgs/{RIG}/events") && !e.retain), "{waiting:?}");
+
+    let _broker = Broker::start_on(port);
+    let mut obs = Observer::connect(port, &format!("wheat3dgs/{RIG}/events")).await;
+    let mut got: Vec<serde_json::Value> = Vec::new();
+    while got.len() < recorded.len() {
+        got.push(obs.next().await.json());
+    }
+    let kinds: Vec<&str> = got.iter().map(|v| v["kind"].as_str().unwrap()).collect();
+    assert_eq!(kinds, recorded, "in order, best-effort retry not among them");
+    let ids: HashSet<&str> = got.iter().map(|v| v["msg_id"].as_str().expect("msg_id")).collect();
+    assert_eq!(ids.len(), recorded.len(), "distinct msg_ids: {got:?}");
+    wait_link(&p, "outbox drained", |l| l.outbox_len == 0).await;
+    assert!(Outbox::open(&outbox).unwrap().is_empty().unwrap());
+    // Online, a recorded event is delivered straight away (through the outbox).
+    p.publish_event(EventPayload::new("scan_finished", Severity::Info, "online")).unwrap();
+    let v = obs.next().await.json();
+    assert_eq!((v["kind"].as_str(), v["message"].as_str()), (Some("scan_finished"), Some("online")));
+    assert!(v["msg_id"].is_string(), "{v}");
     p.shutdown().await.unwrap();
 }
 

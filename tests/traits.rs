@@ -164,3 +164,36 @@ fn traits_of_a_labelled_model_use_centres_or_splat_samples() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("expected an `instance` property") && err.trim().lines().count() == 1, "{err}");
 }
+
+/// Guards issue 17: `eval traits` with nothing to compare (no shared id, every centre 10 m
+/// away, a header-only table) is a one-line error and exit 1, not an empty report that passes.
+#[test]
+fn eval_traits_with_no_matched_head_is_an_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("ds");
+    write_dataset(Preset::Tiny, 2, &ds).unwrap();
+    let gt = ds.join("gt/heads.csv");
+    let mut moved = read_heads_csv(&gt).unwrap();
+    for h in &mut moved {
+        h.id += 10_000;
+        h.centre[0] += 10.0;
+    }
+    let far = dir.path().join("far.csv");
+    wheat3dgs::store::heads::write_heads_csv(&far, &moved).unwrap();
+    let header_only = dir.path().join("empty.csv");
+    std::fs::write(&header_only, format!("{}\n", wheat3dgs::store::heads::HEADS_CSV_HEADER)).unwrap();
+    for (pred, by) in [(&far, "id"), (&far, "centre"), (&header_only, "centre")] {
+        for json in [false, true] {
+            let mut args = vec!["eval", "traits", "--pred", s(pred), "--ref", s(&gt), "--match", by];
+            if json {
+                args.push("--json");
+            }
+            let o = wheatd(&args);
+            let err = String::from_utf8_lossy(&o.stderr);
+            assert_eq!(o.status.code(), Some(1), "{args:?}: {err}");
+            assert_eq!(err.trim().lines().count(), 1, "{err}");
+            assert!(err.contains("matched") && err.contains(s(pred)), "{err}");
+            assert!(o.stdout.is_empty(), "no report for nothing: {}", String::from_utf8_lossy(&o.stdout));
+        }
+    }
+}

@@ -109,6 +109,19 @@ fn eval_traits(
         ..Default::default()
     };
     let report = agreement(&refs, &est, &params)?;
+    if report.pairs.is_empty() {
+        let how = match params.match_by {
+            MatchBy::Id => "by id".to_string(),
+            MatchBy::Centre => format!("by centre within {tolerance_cm} cm"),
+        };
+        anyhow::bail!(
+            "no head of {} ({} heads) matched one of {} ({} heads) {how}: nothing to compare",
+            pred.display(),
+            report.n_estimate,
+            reference.display(),
+            report.n_reference
+        );
+    }
     if json {
         println!("{}", serde_json::to_string_pretty(&report)?);
         return Ok(ExitCode::SUCCESS);

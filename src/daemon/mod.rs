@@ -83,9 +83,10 @@ pub enum DaemonError {
 }
 
 impl DaemonError {
-    /// Bad usage or bad config: exit code 2.
+    /// Bad usage or bad config (credentials included: a missing or empty password is a config
+    /// error found at start-up): exit code 2, which the systemd unit does not restart on.
     pub fn is_usage(&self) -> bool {
-        matches!(self, DaemonError::Config(_) | DaemonError::Usage(_))
+        matches!(self, DaemonError::Config(_) | DaemonError::Usage(_) | DaemonError::Credentials(_))
     }
 }
 
@@ -333,10 +334,10 @@ async fn scan_plot_inner(ctx: &Arc<Ctx>, scan_id: &str, plot: &PlotConfig) -> Re
                     "disk_low",
                     Severity::Error,
                     format!(
-                        "scan {scan_id} of plot {plot_id} refused: {:.2} GB free on {}, the scan needs {:.2} GB plus storage.min_free_gb = {} GB",
-                        free as f64 / 1e9,
+                        "scan {scan_id} of plot {plot_id} refused: {} free on {}, the scan needs {} plus storage.min_free_gb = {} GB",
+                        storage::human_bytes(free),
                         ctx.root.display(),
-                        need as f64 / 1e9,
+                        storage::human_bytes(need),
                         ctx.cfg.storage.min_free_gb
                     ),
                 );
@@ -737,7 +738,7 @@ pub async fn run(cfg: Config, mode: Mode, opts: StartOptions) -> Result<Option<S
     // daemon works without a broker too.
     let mut link = ctx.publisher.link();
     if tokio::time::timeout(Duration::from_secs(5), link.wait_for(|l| l.connected)).await.is_err() {
-        tracing::warn!(url = %ctx.cfg.mqtt.url, "broker not reachable yet; working offline, summaries wait in the outbox");
+        tracing::warn!(url = %crate::publish::broker::redact_userinfo(&ctx.cfg.mqtt.url), "broker not reachable yet; working offline, summaries wait in the outbox");
     }
     let mut jobs = JoinSet::new();
     ctx.state(Phase::Idle, None, None, None, 0.0);

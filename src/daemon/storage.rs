@@ -12,6 +12,19 @@ use super::state::{ScanStatus, StateDb};
 use super::Ctx;
 use crate::config::Config;
 
+/// `bytes` in decimal units with the figures showing (`812 B`, `3.4 kB`, `45.0 MB`, `12.30 GB`,
+/// `2.10 TB`), as disk sizes and `storage.min_free_gb` are stated.
+pub fn human_bytes(bytes: u64) -> String {
+    let b = bytes as f64;
+    match bytes {
+        0..1_000 => format!("{bytes} B"),
+        1_000..1_000_000 => format!("{:.1} kB", b / 1e3),
+        1_000_000..1_000_000_000 => format!("{:.1} MB", b / 1e6),
+        1_000_000_000..1_000_000_000_000 => format!("{:.2} GB", b / 1e9),
+        _ => format!("{:.2} TB", b / 1e12),
+    }
+}
+
 /// Free bytes available to the daemon on the file system of `path`.
 pub fn free_bytes(path: &Path) -> std::io::Result<u64> {
     let s = rustix::fs::statvfs(path).map_err(std::io::Error::from)?;
@@ -99,6 +112,21 @@ pub fn prune_raw(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Guards the disk refusal's figures: small sizes read in kB/MB, never "0.00 GB".
+    #[test]
+    fn human_bytes_shows_the_figures_of_small_and_large_sizes() {
+        for (b, s) in [
+            (0, "0 B"),
+            (999, "999 B"),
+            (3_400, "3.4 kB"),
+            (45_000_000, "45.0 MB"),
+            (12_300_000_000, "12.30 GB"),
+            (2_100_000_000_000, "2.10 TB"),
+        ] {
+            assert_eq!(human_bytes(b), s);
+        }
+    }
 
     #[test]
     fn free_bytes_of_a_temp_dir_is_positive_and_missing_paths_are_errors() {

@@ -37,7 +37,9 @@ impl BrokerUrl {
         }
         let authority = rest.strip_suffix('/').unwrap_or(rest);
         if authority.contains('@') {
-            return Err(bad("user info (user:password@) is not supported"));
+            return Err(bad(
+                "user info (user:password@) is not supported: set mqtt.username and mqtt.password_file",
+            ));
         }
         if let Some(c) = authority.chars().find(|c| matches!(c, '/' | '?' | '#')) {
             return Err(bad(&format!("unexpected {c:?}: only host and port may follow the scheme")));
@@ -93,6 +95,17 @@ impl FromStr for BrokerUrl {
     }
 }
 
+/// `url` with any user info (`user:password@`) replaced by `***@`, so that a URL can be shown
+/// in an error or a log without the credentials in it.
+pub fn redact_userinfo(url: &str) -> String {
+    let start = url.find("://").map_or(0, |i| i + 3);
+    let end = url[start..].find(['/', '?', '#']).map_or(url.len(), |i| start + i);
+    match url[start..end].rfind('@') {
+        Some(at) => format!("{}***{}", &url[..start], &url[start + at..]),
+        None => url.to_string(),
+    }
+}
+
 impl fmt::Display for BrokerUrl {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         write!(f, "{}://{}:{}", if self.tls { "mqtts" } else { "mqtt" }, self.host, self.port)
@@ -132,7 +145,7 @@ mod tests {
             ("mqtt://h:0", "port must be 1..65535"),
             ("mqtt://h:70000", "port must be 1..65535"),
             ("mqtt://h:x", "port must be 1..65535"),
-            ("mqtt://u:p@h", "user info"),
+            ("mqtt://u:p@h", "mqtt.password_file"),
             ("mqtt://h/path", "unexpected '/'"),
             ("mqtt://h?client_id=1", "unexpected '?'"),
             ("mqtt://::1:1883", "IPv6 hosts must be in brackets"),
@@ -141,10 +154,27 @@ mod tests {
             ("mqtt://h o", "unexpected ' '"),
         ] {
             let e = BrokerUrl::parse(url).unwrap_err().to_string();
-            assert!(e.starts_with(&format!("invalid MQTT broker URL {url:?}: ")), "{url}: {e}");
+            let shown = redact_userinfo(url);
+            assert!(e.starts_with(&format!("invalid MQTT broker URL {shown:?}: ")), "{url}: {e}");
             assert!(e.contains(needle), "{url}: {e}");
             assert!(!e.contains('\n'));
         }
+    }
+
+    #[test]
+    fn a_password_in_the_url_never_appears_in_the_error() {
+        for url in [
+            "mqtt://rig:s3cret@h:1883",
+            "mqtts://rig:s3cret@h",
+            "mqtt://rig:s3cret@",
+            "rig:s3cret@h",
+            "x://a:s3cret@b/c",
+        ] {
+            let e = BrokerUrl::parse(url).unwrap_err().to_string();
+            assert!(!e.contains("s3cret") && !e.contains("rig:"), "{url}: {e}");
+        }
+        assert_eq!(redact_userinfo("mqtt://u:p@h:1/x@y"), "mqtt://***@h:1/x@y");
+        assert_eq!(redact_userinfo("mqtt://h:1"), "mqtt://h:1");
     }
 
     #[cfg(not(feature = "mqtt-tls"))]

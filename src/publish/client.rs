@@ -2,6 +2,10 @@
 //! PUBACK tracking and the `cmd/scan` subscription.
 //!
 //! Connection: MQTT 3.1.1, clean session, last will `status` = `offline` (retained, QoS 1).
+//! A `cmd/scan` payload over `max_command_bytes` is rejected with an event; packets are read up
+//! to 16 MiB so that such a command never costs the connection (3.1.1 has no way to ask the
+//! broker for a smaller limit; a larger packet still drops it — set the broker's
+//! `message_size_limit` below 16 MiB where publishers are not trusted).
 //! After every CONNACK the task publishes `status` = `online` (retained), subscribes to
 //! `cmd/scan` (QoS 1), re-publishes the latest `state` (retained) and sends the outbox, oldest
 //! first, at most `window` summaries in flight. When the connection fails it retries with
@@ -17,9 +21,11 @@
 //! connection drops, rumqttc discards unacknowledged publishes (clean session) and the task
 //! forgets its map: every row still in the outbox is sent again after the next CONNACK.
 //!
-//! Best effort: `events` and `stats` are sent only while connected and are dropped otherwise
-//! (counted in [`Link::events_dropped`]); they are not retained and never stored. `state` is
-//! latest-wins: only the newest value is kept and it is re-published on every connect.
+//! Recorded events ([`kinds::RECORDED`]: `scan_finished`, `scan_failed`, `camera_lost`,
+//! `disk_low`) go through the outbox like summaries (not retained, each with a `msg_id`).
+//! Best effort: other `events` and `stats` are sent only while connected and are dropped
+//! otherwise (counted in [`Link::events_dropped`]); they are not retained and never stored.
+//! `state` is latest-wins: only the newest value is kept and it is re-published on every connect.
 
 use std::collections::{HashMap, HashSet, VecDeque};
 use std::path::PathBuf;
@@ -41,8 +47,13 @@ use super::payload::{kinds, EventPayload, PlotSummary, Severity, StatePayload, S
 use super::topics::{Status, Topics};
 use crate::config::MqttConfig;
 
-/// Largest incoming MQTT packet (commands are tiny; this only bounds memory).
-const MAX_INCOMING_PACKET: usize = 64 * 1024;
+/// Largest `mqtt.max_command_bytes`.
+pub const MAX_COMMAND_BYTES_LIMIT: usize = 16 * 1024 * 1024;
+/// Largest incoming MQTT packet. MQTT 3.1.1 cannot tell the broker a limit, and rumqttc drops
+/// the connection on a larger packet, so this is set well above any command we accept: a
+/// command up to this size is read and rejected with an event (`max_command_bytes`), and the
+/// connection stays. It bounds the memory one message can take.
+const MAX_INCOMING_PACKET: usize = MAX_COMMAND_BYTES_LIMIT + 64 * 1024;
 /// Largest outgoing MQTT packet: any outbox payload plus topic and header.
 const MAX_OUTGOING_PACKET: usize = MAX_PAYLOAD_BYTES + 64 * 1024;
 
@@ -72,6 +83,9 @@ pub struct PublisherOptions {
     /// Valid `cmd/scan` commands waiting for the daemon (default 8); more are dropped with an
     /// event.
     pub command_capacity: usize,
+    /// Largest `cmd/scan` payload taken (default 64 KiB, `mqtt.max_command_bytes`); a larger
+    /// one is rejected with a `command_rejected` event and costs nothing else.
+    pub max_command_bytes: usize,
     /// Username and password for the broker; `None`: anonymous. Never from the config file
     /// (the daemon reads the password from a file or a systemd credential).
     pub credentials: Option<Credentials>,
@@ -110,6 +124,7 @@ impl PublisherOptions {
             window: 8,
             shutdown_timeout: Duration::from_secs(5),
             command_capacity: 8,
+            max_command_bytes: cfg.max_command_bytes,
             credentials: None,
         };
         o.validate()?;
@@ -146,6 +161,12 @@ impl PublisherOptions {
         }
         if self.command_capacity == 0 {
             return bad("command_capacity", "must be positive".into());
+        }
+        if !(1..=MAX_COMMAND_BYTES_LIMIT).contains(&self.max_command_bytes) {
+            return bad(
+                "max_command_bytes",
+                format!("must be 1..={MAX_COMMAND_BYTES_LIMIT}, found {}", self.max_command_bytes),
+            );
         }
         Ok(())
     }
@@ -355,6 +376,8 @@ struct Worker {
     rows_in_flight: HashSet<i64>,
     shutdown: Option<ShutdownState>,
     finished: bool,
+    /// Recorded events stored so far (numbers their `msg_id`s).
+    events_recorded: u64,
 }
 
 impl Worker {
@@ -382,6 +405,7 @@ impl Worker {
             rows_in_flight: HashSet::new(),
             shutdown: None,
             finished: false,
+            events_recorded: 0,
             opts,
         }
     }
@@ -495,6 +519,7 @@ impl Worker {
                 let _ = reply.send(r);
                 self.send_rows();
             }
+            Request::Event(event) if kinds::is_recorded(&event.kind) => self.record_event(event),
             Request::Event(event) => self.send_event(&event),
             Request::Shutdown(reply) => {
                 let deadline = Instant::now() + self.opts.shutdown_timeout;
@@ -519,6 +544,26 @@ impl Worker {
             Err(e) => {
                 tracing::warn!("MQTT publish to {topic} not queued: {e}");
                 false
+            }
+        }
+    }
+
+    /// Stores a recorded event in the outbox (it leaves on PUBACK, as summaries do); if the
+    /// outbox cannot take it, it is still sent best effort.
+    fn record_event(&mut self, mut event: EventPayload) {
+        self.events_recorded += 1;
+        let n = self.events_recorded;
+        let ms = event.at.unix_timestamp_nanos() / 1_000_000;
+        let id =
+            event.msg_id.get_or_insert_with(|| format!("{}:event:{ms}:{n}", self.opts.client_id)).clone();
+        match self.outbox.enqueue(&id, &self.topics.events(), &event.to_json(), false) {
+            Ok(_) => {
+                self.refresh_outbox_len();
+                self.send_rows();
+            }
+            Err(e) => {
+                tracing::warn!("event {} not stored ({e}); sending it best effort", event.kind);
+                self.send_event(&event);
             }
         }
     }
@@ -666,7 +711,16 @@ impl Worker {
             tracing::debug!("MQTT message on unexpected topic {} ignored", p.topic);
             return;
         }
-        match parse_scan_command(&p.payload, p.retain) {
+        let parsed = if p.payload.len() > self.opts.max_command_bytes {
+            Err(format!(
+                "payload of {} bytes is larger than mqtt.max_command_bytes = {}",
+                p.payload.len(),
+                self.opts.max_command_bytes
+            ))
+        } else {
+            parse_scan_command(&p.payload, p.retain)
+        };
+        match parsed {
             Ok(cmd) => match self.commands.try_send(cmd) {
                 Ok(()) => {}
                 Err(e) => {

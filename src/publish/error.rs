@@ -10,7 +10,7 @@ use std::time::Duration;
 /// Error of the MQTT publishing layer.
 #[derive(Debug, thiserror::Error)]
 pub enum PublishError {
-    /// The broker URL of the config cannot be used.
+    /// The broker URL of the config cannot be used (`url` is shown without its user info).
     #[error("invalid MQTT broker URL {url:?}: {reason}")]
     BadUrl { url: String, reason: String },
     /// An id or prefix that becomes part of a topic is not allowed there.
@@ -53,7 +53,7 @@ pub type Result<T, E = PublishError> = std::result::Result<T, E>;
 
 impl PublishError {
     pub(crate) fn bad_url(url: &str, reason: impl Into<String>) -> Self {
-        Self::BadUrl { url: url.to_string(), reason: reason.into() }
+        Self::BadUrl { url: super::broker::redact_userinfo(url), reason: reason.into() }
     }
 
     pub(crate) fn outbox(path: impl Into<PathBuf>, msg: impl std::fmt::Display) -> Self {

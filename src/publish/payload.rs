@@ -23,6 +23,17 @@ pub mod kinds {
     pub const COMMAND_REJECTED: &str = "command_rejected";
     /// A valid `cmd/scan` could not be handed to the daemon (its command queue is full).
     pub const COMMAND_DROPPED: &str = "command_dropped";
+
+    /// Kinds that are part of a night's record (DESIGN.md §6, round 2): they go through the
+    /// outbox like summaries, with a `msg_id`, and survive broker outages and restarts.
+    /// `camera_lost` is the daemon's name for a camera going offline.
+    pub const RECORDED: &[&str] =
+        &["scan_finished", "scan_failed", "camera_offline", "camera_lost", "disk_low"];
+
+    /// Whether events of `kind` go through the outbox ([`RECORDED`]).
+    pub fn is_recorded(kind: &str) -> bool {
+        RECORDED.contains(&kind)
+    }
 }
 
 /// Now, in UTC, to the millisecond (what every payload time uses).
@@ -158,12 +169,16 @@ pub struct EventPayload {
     pub message: String,
     #[serde(with = "time::serde::rfc3339")]
     pub at: OffsetDateTime,
+    /// Stable id for de-duplication, set on [recorded](kinds::RECORDED) events when they are
+    /// stored in the outbox (`<client_id>:event:<unix ms>:<n>`); absent on best-effort ones.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub msg_id: Option<String>,
 }
 
 impl EventPayload {
     /// An event happening now.
     pub fn new(kind: impl Into<String>, severity: Severity, message: impl Into<String>) -> EventPayload {
-        EventPayload { kind: kind.into(), severity, message: message.into(), at: now_utc() }
+        EventPayload { kind: kind.into(), severity, message: message.into(), at: now_utc(), msg_id: None }
     }
 
     /// JSON payload.

@@ -202,9 +202,14 @@ impl MqttRig {
                 }
             })
             .map_err(|e| HalError::other(format!("mqtt rig {id}: cannot start the MQTT thread: {e}")))?;
-        let info = settings
-            .limits()
-            .rig_info(id, &format!("mqtt bridge: {} via {}", settings.goal_topic, settings.url));
+        let info = settings.limits().rig_info(
+            id,
+            &format!(
+                "mqtt bridge: {} via {}",
+                settings.goal_topic,
+                crate::publish::broker::redact_userinfo(&settings.url)
+            ),
+        );
         let mut rig = MqttRig {
             info,
             clock,

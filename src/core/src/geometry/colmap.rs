@@ -536,6 +536,9 @@ fn read_points_text(path: &Path) -> Result<Vec<Point3D>> {
             parse_num(f[5], "G (0..255)").map_err(err)?,
             parse_num(f[6], "B (0..255)").map_err(err)?,
         ];
+        if xyz.iter().any(|v: &f64| !v.is_finite()) {
+            return Err(err(format!("point {id}: X Y Z must be finite, found {} {} {}", f[1], f[2], f[3])));
+        }
         let error = parse_num(f[7], "ERROR").map_err(err)?;
         if let Some(bad) = f[8..].iter().find(|t| t.parse::<u32>().is_err()) {
             return Err(err(format!("TRACK: expected an integer id, found {bad:?}")));
@@ -716,6 +719,10 @@ fn read_points_binary(path: &Path) -> Result<Vec<Point3D>> {
     for _ in 0..n {
         let id = c.u64("POINT3D_ID")?;
         let xyz = [c.f64("X")?, c.f64("Y")?, c.f64("Z")?];
+        if xyz.iter().any(|v| !v.is_finite()) {
+            let msg = format!("point {id}: X Y Z must be finite, found {} {} {}", xyz[0], xyz[1], xyz[2]);
+            return Err(record_error(path, None, msg));
+        }
         let rgb = c.arr::<3>("RGB")?;
         let error = c.f64("ERROR")?;
         let track = c.u64("track length")?;
@@ -960,6 +967,30 @@ mod tests {
         write_model_files(dir.path(), "1 PINHOLE 10 10 5 5 5 5\n", "", "1 0 0 0 1 2 300 0\n");
         let msg = read_model(dir.path()).unwrap_err().to_string();
         assert!(msg.contains("points3D.txt line 1") && msg.contains("B (0..255)"), "{msg}");
+    }
+
+    /// Guards issue 17: a NaN point is named at load (file, line, point), not found later as
+    /// "training diverged".
+    #[test]
+    fn non_finite_points_are_refused_naming_file_line_and_point() {
+        let dir = tempfile::tempdir().unwrap();
+        for (xyz, shown) in [("nan 0 0", "nan 0 0"), ("0 inf 0", "0 inf 0"), ("0 0 -NaN", "0 0 -NaN")] {
+            write_model_files(
+                dir.path(),
+                "1 PINHOLE 10 10 5 5 5 5\n",
+                "",
+                &format!("1 0 0 0 1 2 3 0\n7 {xyz} 1 2 3 0\n"),
+            );
+            let msg = read_model(dir.path()).unwrap_err().to_string();
+            assert!(msg.contains("points3D.txt line 2") && msg.contains("point 7"), "{msg}");
+            assert!(msg.contains("must be finite") && msg.contains(shown), "{msg}");
+        }
+        let mut points = sample_points();
+        points[0].xyz[1] = f64::NAN;
+        let bin = tempfile::tempdir().unwrap();
+        ColmapModel::from_views(&sample_views(), &points).write_binary(bin.path()).unwrap();
+        let msg = read_model(bin.path()).unwrap_err().to_string();
+        assert!(msg.contains("points3D.bin") && msg.contains("must be finite"), "{msg}");
     }
 
     #[test]

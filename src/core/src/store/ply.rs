@@ -130,7 +130,9 @@ fn parse_binary_body(
         )
     };
     let mut out = Vec::new();
-    for (ei, el) in elements.iter().enumerate().take(vi + 1) {
+    // Every element is read, those after the vertices too, so that a file holding more than
+    // its header declares is refused rather than read in part.
+    for (ei, el) in elements.iter().enumerate() {
         // Fixed-size records need at least this many bytes; check before allocating.
         let min: usize = el.props.iter().map(|p| p.list.map_or(p.ty.size(), |c| c.size())).sum();
         let count = usize::try_from(el.count).unwrap_or(usize::MAX);
@@ -173,7 +175,22 @@ fn parse_binary_body(
             }
         }
     }
+    if pos != bytes.len() {
+        let msg = format!(
+            "{}, which end at byte {pos}, but the file has {} bytes ({} more)",
+            declared(elements),
+            bytes.len(),
+            bytes.len() - pos
+        );
+        return Err(StoreError::invalid(path, msg));
+    }
     Ok(out)
+}
+
+/// What the header declares, for the error of a file that holds more (`1200 vertex, 0 face records`).
+fn declared(elements: &[Element]) -> String {
+    let els: Vec<String> = elements.iter().map(|e| format!("{} {}", e.count, e.name)).collect();
+    format!("the header declares {} records", els.join(", "))
 }
 
 fn parse_ascii_body(
@@ -188,7 +205,7 @@ fn parse_ascii_body(
         std::str::from_utf8(body).map_err(|_| StoreError::invalid(path, "ASCII PLY body is not text"))?;
     let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty());
     let mut out = Vec::new();
-    for (ei, el) in elements.iter().enumerate().take(vi + 1) {
+    for (ei, el) in elements.iter().enumerate() {
         for r in 0..el.count {
             let Some((li, line)) = lines.next() else {
                 return Err(StoreError::invalid(
@@ -230,6 +247,13 @@ fn parse_ascii_body(
             }
             out.push(p);
         }
+    }
+    let extra = lines.count();
+    if extra > 0 {
+        return Err(StoreError::invalid(
+            path,
+            format!("{}, but the body has {extra} more non-empty lines", declared(elements)),
+        ));
     }
     Ok(out)
 }
@@ -310,7 +334,10 @@ mod tests {
 
     #[test]
     fn malformed_ply_files_are_rejected_with_reason() {
-        let cases: [(&[u8], &str); 5] = [
+        let cases: [(&[u8], &str); 8] = [
+            (b"ply\nformat binary_little_endian 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n\0\0\0\0\0\0\0\0\0\0\0\0\0\0\0\0", "declares 1 vertex records, which end at byte 127, but the file has 131 bytes (4 more)"),
+            (b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n1 2 3\n4 5 6\n", "declares 1 vertex records, but the body has 1 more non-empty lines"),
+            (b"ply\nformat binary_little_endian 1.0\nelement vertex 0\nproperty float x\nproperty float y\nproperty float z\nelement face 1\nproperty list uchar int v\nend_header\n\x05\0\0\0\0", "truncated: list v"),
             (b"plx\n", "not a PLY file"),
             (b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nend_header\n1 2\n", "no scalar property z"),
             (b"ply\nformat binary_little_endian 1.0\nelement vertex 1000000\nproperty float x\nproperty float y\nproperty float z\nend_header\n", "truncated: 1000000 vertex records"),
