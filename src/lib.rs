@@ -8,6 +8,7 @@
 pub mod cameras;
 pub mod config;
 pub mod daemon;
+pub mod fuzz;
 pub mod publish;
 pub mod rig;
 pub mod sqlite;

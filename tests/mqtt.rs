@@ -558,6 +558,55 @@ async fn oversized_commands_are_rejected_and_never_cost_the_connection() {
     mosquitto_pub(broker.port, &cmd, b"", true);
 }
 
+/// Load (issue 17): 10 000 `cmd/scan` messages in bursts — valid, malformed, oversized and
+/// retained — cost no connection, and every one is accounted for: handed to the daemon, or
+/// rejected or dropped (queue full), each with an event. Bursts of 500 are published once the
+/// previous one is accounted for, so the broker's own per-client queue (1 000) never drops.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_burst_of_ten_thousand_commands_is_accounted_for_and_costs_no_connection() {
+    const N: usize = 10_000;
+    const BURST: usize = 500;
+    let broker = Broker::start();
+    let dir = tempfile::tempdir().unwrap();
+    let (p, mut cmds) = Publisher::start(options(&broker.url(), &dir.path().join("outbox.sqlite"))).unwrap();
+    wait_link(&p, "subscribed", |l| l.subscribed).await;
+    let sender = Observer::connect(broker.port, &format!("wheat3dgs/{RIG}/zz-none")).await;
+    let cmd = format!("wheat3dgs/{RIG}/cmd/scan");
+    let big = vec![b' '; 70 * 1024];
+    let (mut valid, mut retained) = (0usize, 0usize);
+    for start in (0..N).step_by(BURST) {
+        for i in start..start + BURST {
+            let (payload, retain): (Vec<u8>, bool) = match i % 40 {
+                0 => (big.clone(), false),
+                1 | 2 => (br#"{"plot": "plot_1"}"#.to_vec(), true),
+                n if n % 2 == 0 => (b"{}".to_vec(), false),
+                _ => (format!("not json {i}").into_bytes(), false),
+            };
+            valid += usize::from(payload.len() < 100 && payload.starts_with(b"{"));
+            retained += usize::from(retain);
+            sender.client.publish(cmd.clone(), QoS::AtLeastOnce, retain, payload).await.unwrap();
+        }
+        let n = (start + BURST) as u64;
+        wait_link(&p, "burst accounted for", |l| {
+            l.commands_taken + l.commands_rejected + l.commands_dropped == n
+        })
+        .await;
+    }
+    let link = p.link().borrow().clone();
+    assert!(link.connected && link.connects == 1, "the connection stayed: {link:?}");
+    // Retained ones arrive live with the flag cleared (MQTT 3.1.1 §3.3.1.3): valid commands.
+    assert_eq!(link.commands_taken + link.commands_dropped, valid as u64, "{link:?}");
+    assert_eq!(link.commands_rejected, (N - valid) as u64, "{link:?}");
+    assert!(retained > 0 && link.commands_taken == 8, "the queue (8) filled, the rest dropped: {link:?}");
+    let mut taken = 0;
+    while cmds.try_recv().is_ok() {
+        taken += 1;
+    }
+    assert_eq!(taken, 8);
+    mosquitto_pub(broker.port, &cmd, b"", true);
+    p.shutdown().await.unwrap();
+}
+
 /// Guards issue 17: the events that are part of a night's record (`scan_finished`,
 /// `scan_failed`, `camera_lost`, `disk_low`) wait in the outbox while the broker is down and
 /// arrive once it is back, each with a `msg_id`; best-effort kinds are still dropped.

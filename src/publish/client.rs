@@ -187,6 +187,12 @@ pub struct Link {
     pub delivered: u64,
     /// Events and stats not sent because the broker was unreachable.
     pub events_dropped: u64,
+    /// `cmd/scan` messages handed to the daemon since start.
+    pub commands_taken: u64,
+    /// `cmd/scan` messages rejected (malformed, retained, too large), each with an event.
+    pub commands_rejected: u64,
+    /// Valid `cmd/scan` messages dropped because the daemon's queue was full, each with an event.
+    pub commands_dropped: u64,
     /// The last connection or outbox error, one line.
     pub last_error: Option<String>,
 }
@@ -722,8 +728,9 @@ impl Worker {
         };
         match parsed {
             Ok(cmd) => match self.commands.try_send(cmd) {
-                Ok(()) => {}
+                Ok(()) => self.update_link(|l| l.commands_taken += 1),
                 Err(e) => {
+                    self.update_link(|l| l.commands_dropped += 1);
                     let why = match e {
                         mpsc::error::TrySendError::Full(_) => "the daemon's command queue is full",
                         mpsc::error::TrySendError::Closed(_) => "the daemon no longer takes commands",
@@ -737,6 +744,7 @@ impl Worker {
                 }
             },
             Err(reason) => {
+                self.update_link(|l| l.commands_rejected += 1);
                 tracing::warn!("cmd/scan rejected: {reason}");
                 self.send_event(&EventPayload::new(
                     kinds::COMMAND_REJECTED,

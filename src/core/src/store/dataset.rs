@@ -248,13 +248,7 @@ impl Dataset {
     pub fn load_image(&self, view: &str) -> Result<RgbImage> {
         let v = self.view_or_err(view)?;
         let path = self.image_path(view);
-        let img = image::ImageReader::open(&path)
-            .map_err(|e| StoreError::io(&path, "cannot open image", e))?
-            .with_guessed_format()
-            .map_err(|e| StoreError::io(&path, "cannot read image", e))?
-            .decode()
-            .map_err(|err| StoreError::Image { path: path.clone(), err })?
-            .into_rgb8();
+        let img = decode_image(&path)?;
         let k = &v.intrinsics;
         if img.dimensions() != (k.width, k.height) {
             return Err(StoreError::invalid(
@@ -419,6 +413,18 @@ fn index_release_masks(
         list.sort_by_key(|(n, _)| *n);
     }
     Ok(out)
+}
+
+/// Decodes the image file `path` as 8-bit RGB, its format guessed from its bytes (what
+/// [`Dataset::load_image`] reads views with).
+pub fn decode_image(path: &Path) -> Result<RgbImage> {
+    Ok(image::ImageReader::open(path)
+        .map_err(|e| StoreError::io(path, "cannot open image", e))?
+        .with_guessed_format()
+        .map_err(|e| StoreError::io(path, "cannot read image", e))?
+        .decode()
+        .map_err(|err| StoreError::Image { path: path.to_path_buf(), err })?
+        .into_rgb8())
 }
 
 #[cfg(test)]

@@ -23,8 +23,14 @@ pub enum StoreError {
     #[error("{}: malformed JSON: {err}", path.display())]
     Json { path: PathBuf, err: serde_json::Error },
     /// An image file cannot be decoded or encoded.
-    #[error("{}: cannot decode image: {err}", path.display())]
+    /// (The decoder's message on one line: some end in or hold a newline.)
+    #[error("{}: cannot decode image: {}", path.display(), one_line(&err.to_string()))]
     Image { path: PathBuf, err: image::ImageError },
+}
+
+/// `s` trimmed, its inner line breaks as spaces.
+fn one_line(s: &str) -> String {
+    s.split_whitespace().collect::<Vec<_>>().join(" ")
 }
 
 /// Result with [`StoreError`].
