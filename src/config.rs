@@ -331,7 +331,7 @@ impl Default for MqttConfig {
             keepalive_s: 30,
             username: None,
             password_file: None,
-            max_command_bytes: 64 * 1024,
+            max_command_bytes: crate::publish::command::DEFAULT_MAX_COMMAND_BYTES,
         }
     }
 }

@@ -1,6 +1,7 @@
 //! Fuzz harnesses: every parser of outside input behind one signature, `fn(&Harness, &[u8])`,
-//! driven by the bounded, seeded corpus-and-mutation test of the suite (`tests/fuzz_corpus.rs`)
-//! and meant for a coverage-guided fuzzer (`cargo fuzz` targets are not written yet).
+//! so that the `cargo fuzz` targets (`fuzz/fuzz_targets/`, libFuzzer, for long local runs,
+//! through [`fuzz_one`]) and the bounded, seeded corpus-and-mutation test of the suite
+//! (`tests/fuzz_corpus.rs`) drive the same code.
 //!
 //! A harness returns the parser's error as its one-line message; a panic, a hang or a
 //! multi-line error is the finding. Parsers that read files get the bytes written to a scratch
@@ -37,6 +38,19 @@ pub const TARGETS: &[Target] = &[
     Target { name: "scan_command", run: scan_command },
     Target { name: "image", run: image_decode },
 ];
+
+/// Runs target `name` on `data` as a coverage-guided fuzzer calls it (`fuzz/fuzz_targets/`):
+/// one harness per thread; a rejection that is not one non-empty line is a finding and panics,
+/// like a panic of the parser itself.
+pub fn fuzz_one(name: &str, data: &[u8]) {
+    thread_local!(static HARNESS: Harness = Harness::new().expect("a scratch folder for the harness"));
+    let t = target(name).unwrap_or_else(|| panic!("no fuzz target {name:?}"));
+    HARNESS.with(|h| {
+        if let Err(e) = (t.run)(h, data) {
+            assert!(!e.trim().is_empty() && !e.contains('\n'), "{name}: error not one line: {e:?}");
+        }
+    });
+}
 
 /// The target called `name`.
 pub fn target(name: &str) -> Option<&'static Target> {
@@ -159,7 +173,8 @@ fn config_toml(h: &Harness, data: &[u8]) -> Result<(), String> {
 }
 
 fn scan_command(_: &Harness, data: &[u8]) -> Result<(), String> {
-    crate::publish::command::parse_scan_command(data, false).map(drop)
+    use crate::publish::command::{parse_scan_command, DEFAULT_MAX_COMMAND_BYTES};
+    parse_scan_command(data, false, DEFAULT_MAX_COMMAND_BYTES).map(drop)
 }
 
 /// The decoding `Dataset::load_image` does (`store::dataset::decode_image`).

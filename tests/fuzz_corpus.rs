@@ -143,3 +143,26 @@ fn every_target_accepts_its_seeds_and_survives_seeded_mutations() {
     eprintln!("{}", report.join("\n"));
     assert!(findings.is_empty(), "{} findings:\n{}", findings.len(), findings.join("\n"));
 }
+
+/// The `cargo fuzz` crate has one target per harness, each calling it by name.
+#[test]
+fn cargo_fuzz_targets_are_the_harnesses() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz");
+    let manifest = std::fs::read_to_string(root.join("Cargo.toml")).unwrap();
+    let mut files: Vec<String> = std::fs::read_dir(root.join("fuzz_targets"))
+        .unwrap()
+        .map(|e| e.unwrap().path().file_stem().unwrap().to_string_lossy().into_owned())
+        .collect();
+    files.sort();
+    let mut names: Vec<String> = TARGETS.iter().map(|t| t.name.to_string()).collect();
+    names.sort();
+    assert_eq!(files, names);
+    for n in &names {
+        let src = std::fs::read_to_string(root.join("fuzz_targets").join(format!("{n}.rs"))).unwrap();
+        assert!(src.contains(&format!("fuzz_one(\"{n}\", data)")), "{n}.rs");
+        assert!(
+            manifest.contains(&format!("name = \"{n}\"\npath = \"fuzz_targets/{n}.rs\"")),
+            "{n} in Cargo.toml"
+        );
+    }
+}

@@ -717,16 +717,7 @@ impl Worker {
             tracing::debug!("MQTT message on unexpected topic {} ignored", p.topic);
             return;
         }
-        let parsed = if p.payload.len() > self.opts.max_command_bytes {
-            Err(format!(
-                "payload of {} bytes is larger than mqtt.max_command_bytes = {}",
-                p.payload.len(),
-                self.opts.max_command_bytes
-            ))
-        } else {
-            parse_scan_command(&p.payload, p.retain)
-        };
-        match parsed {
+        match parse_scan_command(&p.payload, p.retain, self.opts.max_command_bytes) {
             Ok(cmd) => match self.commands.try_send(cmd) {
                 Ok(()) => self.update_link(|l| l.commands_taken += 1),
                 Err(e) => {

@@ -1,6 +1,7 @@
 //! The `cmd/scan` command: its payload schema and validation.
 //!
-//! Schema (JSON, at most [`MAX_COMMAND_BYTES`] bytes, UTF-8):
+//! Schema (JSON, at most `mqtt.max_command_bytes` bytes — default
+//! [`DEFAULT_MAX_COMMAND_BYTES`] — UTF-8):
 //! ```json
 //! {}                    scan every configured plot now
 //! {"plot": "plot_07"}   scan one plot now
@@ -15,8 +16,8 @@ use serde::Deserialize;
 
 use super::topics::check_id;
 
-/// Largest accepted `cmd/scan` payload, bytes.
-pub const MAX_COMMAND_BYTES: usize = 1024;
+/// Default largest accepted `cmd/scan` payload, bytes (`mqtt.max_command_bytes`).
+pub const DEFAULT_MAX_COMMAND_BYTES: usize = 64 * 1024;
 
 /// A valid "scan now" request.
 #[derive(Clone, Debug, PartialEq, Eq, Deserialize)]
@@ -27,13 +28,21 @@ pub struct ScanCommand {
     pub plot: Option<String>,
 }
 
-/// Validates a `cmd/scan` message; the error is the reason, one line.
-pub fn parse_scan_command(payload: &[u8], retained: bool) -> Result<ScanCommand, String> {
+/// Validates a `cmd/scan` message of at most `max_bytes`; the error is the reason, one line
+/// (what it quotes of the payload has its control characters escaped).
+pub fn parse_scan_command(payload: &[u8], retained: bool, max_bytes: usize) -> Result<ScanCommand, String> {
+    parse(payload, retained, max_bytes).map_err(|e| wheat3dgs_core::text::escape_controls(&e))
+}
+
+fn parse(payload: &[u8], retained: bool, max_bytes: usize) -> Result<ScanCommand, String> {
+    if payload.len() > max_bytes {
+        return Err(format!(
+            "payload of {} bytes is larger than mqtt.max_command_bytes = {max_bytes}",
+            payload.len()
+        ));
+    }
     if retained {
         return Err("retained commands are ignored (they would repeat on every reconnect)".into());
-    }
-    if payload.len() > MAX_COMMAND_BYTES {
-        return Err(format!("payload of {} bytes, at most {MAX_COMMAND_BYTES} allowed", payload.len()));
     }
     let text = std::str::from_utf8(payload).map_err(|_| "payload is not UTF-8".to_string())?;
     if text.trim().is_empty() {
@@ -64,14 +73,14 @@ mod tests {
             (b"{\"plot\": \"plot_07\"}", Some("plot_07")),
             (b"{\"plot\": null}", None),
         ] {
-            let c = parse_scan_command(payload, false).unwrap();
+            let c = parse_scan_command(payload, false, DEFAULT_MAX_COMMAND_BYTES).unwrap();
             assert_eq!(c.plot.as_deref(), plot, "{:?}", String::from_utf8_lossy(payload));
         }
     }
 
     #[test]
     fn invalid_commands_give_a_reason() {
-        let big = format!("{{\"plot\": \"{}\"}}", "x".repeat(MAX_COMMAND_BYTES));
+        let big = format!("{{\"plot\": \"{}\"}}", "x".repeat(DEFAULT_MAX_COMMAND_BYTES));
         for (payload, needle) in [
             (&b""[..], "empty payload"),
             (b"scan", "expected {}"),
@@ -81,12 +90,14 @@ mod tests {
             (b"{\"plot\": \"../etc\"}", "invalid plot id"),
             (b"{\"plot\": \"\"}", "must not be empty"),
             (b"\xff\xfe", "not UTF-8"),
-            (big.as_bytes(), "at most 1024"),
+            (big.as_bytes(), "larger than mqtt.max_command_bytes = 65536"),
+            (b"{\"p\\nlot\": 1}", "unknown field `p\\nlot`"),
         ] {
-            let e = parse_scan_command(payload, false).unwrap_err();
+            let e = parse_scan_command(payload, false, DEFAULT_MAX_COMMAND_BYTES).unwrap_err();
             assert!(e.contains(needle), "{:?}: {e}", String::from_utf8_lossy(payload));
             assert!(!e.contains('\n'));
         }
-        assert!(parse_scan_command(b"{}", true).unwrap_err().contains("retained"));
+        assert!(parse_scan_command(b"{}", true, 64).unwrap_err().contains("retained"));
+        assert!(parse_scan_command(b"{}", false, 1).unwrap_err().contains("max_command_bytes = 1"));
     }
 }

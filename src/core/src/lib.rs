@@ -13,5 +13,6 @@ pub mod geometry;
 pub mod ids;
 mod issue;
 pub mod store;
+pub mod text;
 
 pub use issue::ConfigIssue;

@@ -100,7 +100,10 @@ fn parse_heads_csv(path: &Path, bytes: &[u8]) -> Result<Vec<HeadRecord>> {
         return Err(StoreError::line(
             path,
             1,
-            format!("expected header {HEADS_CSV_HEADER}, found {}", found.join(",")),
+            format!(
+                "expected header {HEADS_CSV_HEADER}, found {}",
+                crate::text::escape_controls(&found.join(","))
+            ),
         ));
     }
     let mut heads = Vec::new();
@@ -223,6 +226,8 @@ mod tests {
             ),
             (good.replace(",812,9", ",812"), "h.csv line 2: expected 13 columns, found 12"),
             (String::new(), "h.csv: empty file"),
+            // Found by `cargo fuzz run heads_csv`: a quoted header cell holding a line break.
+            (format!("\"i\nd\",{}", &good[3..]), "found i\\nd,row"),
         ];
         for (text, fragment) in cases {
             let msg = parse_heads_csv(Path::new("h.csv"), text.as_bytes()).unwrap_err().to_string();
