@@ -10,16 +10,11 @@
 mod support;
 
 use std::path::Path;
-use std::process::{Child, Stdio};
+use std::process::Child;
 
 use support::*;
 
 const SLOW_SETTLE: &str = "settle_ms = 2000";
-
-fn start(config: &Path, log: &Path) -> Child {
-    let log = std::fs::OpenOptions::new().create(true).append(true).open(log).unwrap();
-    wheatd().args(["run", "--config"]).arg(config).stderr(Stdio::from(log)).spawn().unwrap()
-}
 
 fn signal(child: &mut Child, sig: &str) -> std::process::ExitStatus {
     let pid = child.id().to_string();
@@ -75,7 +70,7 @@ fn sigkill_during_capture_then_restart_completes_the_night() {
     let (broker, dir, config) = setup(true);
     let rec = Recorder::start(broker.port);
     let log = dir.path().join("wheatd.log");
-    let mut first = start(&config, &log);
+    let mut first = start_daemon(&config, &log);
     rec.wait("capturing position 2", "state", |m| {
         let v = m.json();
         v["phase"] == "capturing" && v["position"] == 2
@@ -88,7 +83,7 @@ fn sigkill_during_capture_then_restart_completes_the_night() {
         db.query_row("SELECT captured_at FROM positions WHERE position = 1", [], |r| r.get(0)).unwrap();
     rec.wait("last will", "status", |m| m.payload == "offline");
 
-    let mut second = start(&config, &log);
+    let mut second = start_daemon(&config, &log);
     check_night_complete(dir.path(), &rec);
     let p1_after: String =
         db.query_row("SELECT captured_at FROM positions WHERE position = 1", [], |r| r.get(0)).unwrap();
@@ -103,7 +98,7 @@ fn sigkill_during_processing_then_restart_processes_once_more_and_publishes_once
     let (broker, dir, config) = setup(false);
     let rec = Recorder::start(broker.port);
     let log = dir.path().join("wheatd.log");
-    let mut first = start(&config, &log);
+    let mut first = start_daemon(&config, &log);
     rec.wait("processing", "state", |m| m.json()["phase"] == "processing");
     signal(&mut first, "-KILL");
     let db = state_db(dir.path());
@@ -112,7 +107,7 @@ fn sigkill_during_processing_then_restart_processes_once_more_and_publishes_once
         .unwrap();
     assert_eq!((status.as_str(), attempts), ("processing", 1), "killed while processing");
 
-    let mut second = start(&config, &log);
+    let mut second = start_daemon(&config, &log);
     check_night_complete(dir.path(), &rec);
     assert_eq!(
         count(&db, "SELECT process_attempts FROM plot_scans"),
@@ -124,7 +119,7 @@ fn sigkill_during_processing_then_restart_processes_once_more_and_publishes_once
     assert!(signal(&mut second, "-TERM").success());
     let online = |r: &Recorder| r.on("status").iter().filter(|m| m.payload == "online").count();
     let before = online(&rec);
-    let mut third = start(&config, &log);
+    let mut third = start_daemon(&config, &log);
     wait_for("online again", WAIT, || online(&rec) > before);
     std::thread::sleep(std::time::Duration::from_secs(2));
     assert!(signal(&mut third, "-TERM").success());
@@ -138,7 +133,7 @@ fn broker_down_before_the_summary_then_back_delivers_it_once() {
     let port = broker.port;
     let rec = Recorder::start(port);
     let log = dir.path().join("wheatd.log");
-    let mut daemon = start(&config, &log);
+    let mut daemon = start_daemon(&config, &log);
     rec.wait("processing", "state", |m| m.json()["phase"] == "processing");
     broker.kill();
     drop(rec);

@@ -558,6 +558,33 @@ async fn oversized_commands_are_rejected_and_never_cost_the_connection() {
     mosquitto_pub(broker.port, &cmd, b"", true);
 }
 
+/// Guards issue 17: no packet a broker can send costs the connection — a 20 MiB retained
+/// command, above the largest `mqtt.max_command_bytes` (16 MiB) that was once the client's
+/// packet limit, is read, rejected with an event, and the same connection carries on.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn command_above_every_configurable_limit_is_rejected_without_a_reconnect() {
+    let broker = Broker::start();
+    let dir = tempfile::tempdir().unwrap();
+    let outbox = dir.path().join("outbox.sqlite");
+    let events = format!("wheat3dgs/{RIG}/events");
+    let cmd = format!("wheat3dgs/{RIG}/cmd/scan");
+    let mut obs = Observer::connect(broker.port, &events).await;
+    let huge = vec![b'x'; 20 * 1024 * 1024];
+    let (p, mut cmds) = Publisher::start(options(&broker.url(), &outbox)).unwrap();
+    wait_link(&p, "subscribed", |l| l.subscribed).await;
+    mosquitto_pub(broker.port, &cmd, &huge, true);
+    let v = obs.next_on(&events).await.json();
+    assert_eq!(v["kind"], "command_rejected", "{v}");
+    assert!(v["message"].as_str().unwrap().contains(&format!("{} bytes", huge.len())), "{v}");
+    mosquitto_pub(broker.port, &cmd, br#"{"plot": "plot_1"}"#, false);
+    let next = tokio::time::timeout(WAIT, cmds.recv()).await.unwrap().unwrap();
+    assert_eq!(next.plot.as_deref(), Some("plot_1"));
+    let link = p.link().borrow().clone();
+    assert!(link.connected && link.connects == 1, "the connection stayed: {link:?}");
+    p.shutdown().await.unwrap();
+    mosquitto_pub(broker.port, &cmd, b"", true);
+}
+
 /// Load (issue 17): 10 000 `cmd/scan` messages in bursts — valid, malformed, oversized and
 /// retained — cost no connection, and every one is accounted for: handed to the daemon, or
 /// rejected or dropped (queue full), each with an event. Bursts of 500 are published once the

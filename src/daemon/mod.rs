@@ -148,13 +148,27 @@ impl Ctx {
     }
 
     fn event(&self, kind: &str, severity: Severity, message: impl Into<String>) {
-        let message = message.into();
+        let event = self.logged_event(kind, severity, message.into());
+        let _ = self.publisher.publish_event(event);
+    }
+
+    /// A recorded event with a stable `msg_id`, on disk in the outbox when this returns: the
+    /// caller changes the scan's status only afterwards, so a crash in between repeats the
+    /// step (and the event, which consumers de-duplicate on `msg_id`) instead of losing it.
+    async fn record(&self, kind: &str, severity: Severity, message: String, msg_id: String) {
+        let event = self.logged_event(kind, severity, message).with_msg_id(msg_id);
+        if let Err(e) = self.publisher.record_event(event).await {
+            tracing::warn!(kind, "event not recorded: {e}");
+        }
+    }
+
+    fn logged_event(&self, kind: &str, severity: Severity, message: String) -> EventPayload {
         match severity {
             Severity::Error => tracing::error!(kind, "{message}"),
             Severity::Warning => tracing::warn!(kind, "{message}"),
             Severity::Info => tracing::info!(kind, "{message}"),
         }
-        let _ = self.publisher.publish_event(EventPayload::new(kind, severity, message));
+        EventPayload::new(kind, severity, message)
     }
 
     fn next_scan(&self) -> Option<OffsetDateTime> {
@@ -461,12 +475,14 @@ async fn scan_plot_inner(ctx: &Arc<Ctx>, scan_id: &str, plot: &PlotConfig) -> Re
                     Some(e) => e.to_string(),
                     None => "the hardware is busy or hung".to_string(),
                 };
-                ctx.db(|db| db.set_status(scan_id, plot_id, ScanStatus::Failed, Some(&msg)))?;
-                ctx.event(
+                ctx.record(
                     "scan_failed",
                     Severity::Error,
                     format!("scan {scan_id} of plot {plot_id} failed at position {position}: {msg}"),
-                );
+                    scan_event_id(&ctx.cfg.rig.id, scan_id, plot_id, "scan_failed"),
+                )
+                .await;
+                ctx.db(|db| db.set_status(scan_id, plot_id, ScanStatus::Failed, Some(&msg)))?;
                 ctx.finish_scan(scan_id, plot_id, ScanOutcome::Failed);
                 return Ok(Captured::NotDone);
             }
@@ -617,28 +633,55 @@ async fn resume(ctx: &Arc<Ctx>, jobs: &mut JoinSet<()>) -> Result<(), DaemonErro
             queue_processing(ctx, jobs, p);
         }
     }
-    // A scheduled night cut short (plots not started yet) goes on while its window is open.
-    for (scan_id, end) in ctx.db(|db| db.unfinished_runs())? {
-        let end = end.and_then(|e| e.parse::<Timestamp>().ok());
+    // A night cut short (plots not started yet) goes on while its window is open; a manual
+    // scan cut short goes on with the plots it asked for, within MANUAL_RESUME_WITHIN.
+    for run in ctx.db(|db| db.unfinished_runs())? {
+        let end = run.window_end.as_deref().and_then(|e| e.parse::<Timestamp>().ok());
+        let scan_id = run.scan_id;
         if end.is_some_and(|e| ctx.clock.now() < e) {
-            tracing::info!(scan_id, "resuming an interrupted night");
-            let plots = ctx.cfg.plots.clone();
-            if run_scan(ctx, jobs, &scan_id, &plots, end).await? {
+            let plots: Vec<PlotConfig> = match &run.plots {
+                None => ctx.cfg.plots.clone(),
+                Some(ids) => ctx.cfg.plots.iter().filter(|p| ids.contains(&p.id)).cloned().collect(),
+            };
+            tracing::info!(scan_id, manual = run.manual, plots = plots.len(), "resuming an interrupted run");
+            // A manual scan has no night window: the limit only decides whether to resume.
+            let window = if run.manual { None } else { end };
+            if run_scan(ctx, jobs, &scan_id, &plots, window).await? {
                 ctx.db(|db| db.finish_run(&scan_id))?;
             }
         } else {
+            if run.manual {
+                tracing::warn!(scan_id, "manual scan interrupted too long ago: not resumed");
+            }
             ctx.db(|db| db.finish_run(&scan_id))?;
         }
     }
     Ok(())
 }
 
-/// A new manual scan id: `YYYYMMDDTHHMMSSZ-m` (UTC), unique in the state database.
-fn manual_scan_id(ctx: &Ctx) -> Result<String, DaemonError> {
-    let base = ctx.clock.now().strftime("%Y%m%dT%H%M%SZ").to_string();
+/// The `msg_id` of a scan's recorded event of `kind` (`<rig>:<scan>:<plot>:<kind>`): the
+/// same whenever the step is repeated after a crash.
+pub(crate) fn scan_event_id(rig: &str, scan_id: &str, plot_id: &str, kind: &str) -> String {
+    format!("{rig}:{scan_id}:{plot_id}:{kind}")
+}
+
+/// How long after it started a manual scan cut short by a crash or a stop is still resumed
+/// at the next start (with the plots it asked for); later it is recorded as finished.
+pub const MANUAL_RESUME_WITHIN: Duration = Duration::from_secs(6 * 3600);
+
+/// A new manual scan of `plots`, recorded: its id `YYYYMMDDTHHMMSSZ-m` (UTC), unique in the
+/// state database.
+fn manual_scan_id(ctx: &Ctx, plots: &[PlotConfig]) -> Result<String, DaemonError> {
+    let now = ctx.clock.now();
+    let base = now.strftime("%Y%m%dT%H%M%SZ").to_string();
+    let resume_until = now
+        .checked_add(jiff::SignedDuration::try_from(MANUAL_RESUME_WITHIN).unwrap_or_default())
+        .unwrap_or(now)
+        .to_string();
+    let ids: Vec<String> = plots.iter().map(|p| p.id.clone()).collect();
     for i in 0..1000 {
         let id = if i == 0 { format!("{base}-m") } else { format!("{base}-m{i}") };
-        if ctx.db(|db| db.start_run(&id, None, "manual", None))? {
+        if ctx.db(|db| db.start_run(&id, None, "manual", Some(&resume_until), Some(&ids)))? {
             return Ok(id);
         }
     }
@@ -754,7 +797,7 @@ pub async fn run(cfg: Config, mode: Mode, opts: StartOptions) -> Result<Option<S
                 .filter(|p| plot.as_ref().is_none_or(|id| &p.id == id))
                 .cloned()
                 .collect();
-            let scan_id = manual_scan_id(&ctx)?;
+            let scan_id = manual_scan_id(&ctx, &plots)?;
             run_scan(&ctx, &mut jobs, &scan_id, &plots, None).await?;
             ctx.db(|db| db.finish_run(&scan_id))?;
             // Wait for processing (or a stop signal), then for the broker to take the summaries.
@@ -794,7 +837,9 @@ pub async fn run(cfg: Config, mode: Mode, opts: StartOptions) -> Result<Option<S
                         let scan_id = schedule::scan_id_for(occurrence);
                         let occ = occurrence.to_string();
                         let trig = if catch_up { "catch-up" } else { "schedule" };
-                        ctx.db(|db| db.start_run(&scan_id, Some(&occ), trig, Some(&window_end.to_string())))?;
+                        ctx.db(|db| {
+                            db.start_run(&scan_id, Some(&occ), trig, Some(&window_end.to_string()), None)
+                        })?;
                         if catch_up {
                             ctx.event(
                                 "catch_up",
@@ -845,7 +890,7 @@ async fn handle_command(ctx: &Arc<Ctx>, jobs: &mut JoinSet<()>, cmd: ScanCommand
             }
         },
     };
-    let scan_id = manual_scan_id(ctx)?;
+    let scan_id = manual_scan_id(ctx, &plots)?;
     ctx.event(
         "command_accepted",
         Severity::Info,

@@ -117,12 +117,14 @@ async fn process_inner(
                             done.summary
                         }
                         Err(e) => {
-                            ctx.db(|db| db.set_status(&scan_id, &plot_id, ScanStatus::Failed, Some(&e)))?;
-                            ctx.event(
+                            ctx.record(
                                 "scan_failed",
                                 Severity::Error,
                                 format!("processing {scan_id}/{plot_id} failed: {e}"),
-                            );
+                                super::scan_event_id(&ctx.cfg.rig.id, &scan_id, &plot_id, "scan_failed"),
+                            )
+                            .await;
+                            ctx.db(|db| db.set_status(&scan_id, &plot_id, ScanStatus::Failed, Some(&e)))?;
                             ctx.finish_scan(&scan_id, &plot_id, ScanOutcome::Failed);
                             return Ok(());
                         }
@@ -135,18 +137,22 @@ async fn process_inner(
         }
     };
     ctx.state(Phase::Publishing, Some(&plot_id), None, Some(&scan_id), 1.0);
-    ctx.publisher.publish_summary(&summary).await?;
-    ctx.db(|db| db.set_status(&scan_id, &plot_id, ScanStatus::Published, None))?;
+    // The summary and its `scan_finished` go into the outbox in one transaction, before the
+    // status says published: a crash in between publishes both again, never one alone.
     let outcome =
         if summary.quality.cameras_missing.is_empty() { ScanOutcome::Ok } else { ScanOutcome::Partial };
-    ctx.event(
-        "scan_finished",
-        Severity::Info,
-        format!(
-            "scan {scan_id} of plot {plot_id}: {} heads, summary {} queued for the broker",
-            summary.n_heads, summary.msg_id
-        ),
-    );
+    let finished = ctx
+        .logged_event(
+            "scan_finished",
+            Severity::Info,
+            format!(
+                "scan {scan_id} of plot {plot_id}: {} heads, summary {} queued for the broker",
+                summary.n_heads, summary.msg_id
+            ),
+        )
+        .with_msg_id(super::scan_event_id(&ctx.cfg.rig.id, &scan_id, &plot_id, "scan_finished"));
+    ctx.publisher.publish_summary_with_event(&summary, finished).await?;
+    ctx.db(|db| db.set_status(&scan_id, &plot_id, ScanStatus::Published, None))?;
     ctx.finish_scan(&scan_id, &plot_id, outcome);
     ctx.state(Phase::Idle, None, None, None, 0.0);
     Ok(())

@@ -21,7 +21,9 @@ use serde::{Deserialize, Serialize};
 
 use super::DaemonError;
 
-const SCHEMA_VERSION: i64 = 1;
+/// Steps from each older schema to the current one (`crate::sqlite::open_migrated`): version 2
+/// records which plots a run asked for, so that a manual scan cut short by a crash resumes.
+const MIGRATIONS: &[&str] = &["ALTER TABLE runs ADD COLUMN plots TEXT;"];
 
 const CREATE: &str = "
 CREATE TABLE runs (
@@ -30,7 +32,8 @@ CREATE TABLE runs (
     trigger     TEXT NOT NULL,
     started_at  TEXT NOT NULL,
     window_end  TEXT,
-    finished_at TEXT
+    finished_at TEXT,
+    plots       TEXT
 );
 CREATE TABLE plot_scans (
     scan_id          TEXT NOT NULL,
@@ -142,18 +145,26 @@ pub fn now_rfc3339() -> String {
     format!("{now:.3}")
 }
 
+/// A run that a previous process started and did not finish ([`StateDb::unfinished_runs`]).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct UnfinishedRun {
+    pub scan_id: String,
+    /// RFC 3339: after it the run is not resumed (a night's window end; a manual scan's resume
+    /// limit).
+    pub window_end: Option<String>,
+    /// Started by `cmd/scan` or `wheatd scan`, not by the schedule.
+    pub manual: bool,
+    /// The plot ids it asked for (`None`: every configured plot).
+    pub plots: Option<Vec<String>>,
+}
+
 impl StateDb {
     /// Opens (creating if needed) the database at `path`.
     pub fn open(path: impl AsRef<Path>) -> Result<StateDb, DaemonError> {
         let path = path.as_ref().to_path_buf();
-        let conn = crate::sqlite::open_versioned(
-            &path,
-            CREATE,
-            SCHEMA_VERSION,
-            "plot_scans",
-            "a wheatd state database",
-        )
-        .map_err(|msg| DaemonError::State { path: path.clone(), msg })?;
+        let conn =
+            crate::sqlite::open_migrated(&path, CREATE, MIGRATIONS, "plot_scans", "a wheatd state database")
+                .map_err(|msg| DaemonError::State { path: path.clone(), msg })?;
         Ok(StateDb { conn, path })
     }
 
@@ -165,20 +176,23 @@ impl StateDb {
         DaemonError::State { path: self.path.clone(), msg: format!("{op}: {e}") }
     }
 
-    /// Records a started run; false if `scan_id` was already recorded.
+    /// Records a started run; false if `scan_id` was already recorded. `plots` are the plot
+    /// ids it asked for (`None`: every configured plot).
     pub fn start_run(
         &self,
         scan_id: &str,
         occurrence: Option<&str>,
         trigger: &str,
         window_end: Option<&str>,
+        plots: Option<&[String]>,
     ) -> Result<bool, DaemonError> {
+        let plots = plots.map(|p| serde_json::to_string(p).unwrap_or_default());
         let n = self
             .conn
             .execute(
-                "INSERT OR IGNORE INTO runs (scan_id, occurrence, trigger, started_at, window_end)
-                 VALUES (?1, ?2, ?3, ?4, ?5)",
-                params![scan_id, occurrence, trigger, now_rfc3339(), window_end],
+                "INSERT OR IGNORE INTO runs (scan_id, occurrence, trigger, started_at, window_end, plots)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6)",
+                params![scan_id, occurrence, trigger, now_rfc3339(), window_end, plots],
             )
             .map_err(|e| self.err("cannot record run", e))?;
         Ok(n > 0)
@@ -199,14 +213,25 @@ impl StateDb {
             .map_err(|e| self.err("cannot read runs", e))
     }
 
-    /// Scheduled runs started but not finished: (scan_id, window_end RFC 3339).
-    pub fn unfinished_runs(&self) -> Result<Vec<(String, Option<String>)>, DaemonError> {
+    /// Runs started but not finished, oldest first.
+    pub fn unfinished_runs(&self) -> Result<Vec<UnfinishedRun>, DaemonError> {
         let mut st = self
             .conn
-            .prepare("SELECT scan_id, window_end FROM runs WHERE finished_at IS NULL AND occurrence IS NOT NULL ORDER BY started_at")
+            .prepare(
+                "SELECT scan_id, window_end, occurrence IS NULL, plots FROM runs
+                 WHERE finished_at IS NULL ORDER BY started_at",
+            )
             .map_err(|e| self.err("cannot read runs", e))?;
         let rows = st
-            .query_map([], |r| Ok((r.get(0)?, r.get(1)?)))
+            .query_map([], |r| {
+                let plots: Option<String> = r.get(3)?;
+                Ok(UnfinishedRun {
+                    scan_id: r.get(0)?,
+                    window_end: r.get(1)?,
+                    manual: r.get(2)?,
+                    plots: plots.and_then(|p| serde_json::from_str(&p).ok()),
+                })
+            })
             .map_err(|e| self.err("cannot read runs", e))?
             .collect::<rusqlite::Result<Vec<_>>>()
             .map_err(|e| self.err("cannot read runs", e))?;
@@ -425,14 +450,58 @@ mod tests {
         assert_eq!(format!("{t:.3}"), a);
     }
 
+    /// Guards the schema change of version 2: a state file written by version 1 (no
+    /// `runs.plots`) opens, keeps its rows, and its unfinished runs mean every plot.
+    #[test]
+    fn version_1_state_is_migrated_and_manual_runs_keep_their_plots() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("wheatd.sqlite");
+        let v1 = CREATE.replace(",\n    plots       TEXT\n", "\n");
+        assert!(!v1.contains("plots"), "{v1}");
+        let c = rusqlite::Connection::open(&path).unwrap();
+        c.execute_batch(&format!("{v1} PRAGMA user_version = 1;")).unwrap();
+        c.execute(
+            "INSERT INTO runs (scan_id, occurrence, trigger, started_at, window_end) VALUES ('old', 'o', 'schedule', '2000-01-01T00:00:00.000Z', 'w')",
+            [],
+        )
+        .unwrap();
+        drop(c);
+        let db = StateDb::open(&path).unwrap();
+        let plots = ["plot_2".to_string()];
+        assert!(db.start_run("m", None, "manual", Some("z"), Some(&plots)).unwrap());
+        let runs = db.unfinished_runs().unwrap();
+        assert_eq!(
+            runs,
+            [
+                UnfinishedRun {
+                    scan_id: "old".into(),
+                    window_end: Some("w".into()),
+                    manual: false,
+                    plots: None
+                },
+                UnfinishedRun {
+                    scan_id: "m".into(),
+                    window_end: Some("z".into()),
+                    manual: true,
+                    plots: Some(vec!["plot_2".into()])
+                },
+            ]
+        );
+        db.finish_run("m").unwrap();
+        assert_eq!(db.unfinished_runs().unwrap().len(), 1);
+    }
+
     #[test]
     fn plot_scan_life_cycle_survives_reopening() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("state/wheatd.sqlite");
         {
             let db = StateDb::open(&path).unwrap();
-            assert!(db.start_run("s1", Some("2026-06-12T20:00:00Z"), "schedule", None).unwrap());
-            assert!(!db.start_run("s1", Some("2026-06-12T20:00:00Z"), "schedule", None).unwrap(), "once");
+            assert!(db.start_run("s1", Some("2026-06-12T20:00:00Z"), "schedule", None, None).unwrap());
+            assert!(
+                !db.start_run("s1", Some("2026-06-12T20:00:00Z"), "schedule", None, None).unwrap(),
+                "once"
+            );
             db.create_plot_scan("s1", "p1", Path::new("/d"), Path::new("/r")).unwrap();
             db.commit_position("s1", "p1", 1, "t1", &serde_json::json!({"frames": 12})).unwrap();
             db.commit_position("s1", "p1", 1, "t1", &serde_json::json!({"frames": 12})).unwrap();

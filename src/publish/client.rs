@@ -42,18 +42,21 @@ use tokio::time::{self, Instant, MissedTickBehavior};
 use super::broker::BrokerUrl;
 use super::command::{parse_scan_command, ScanCommand};
 use super::error::{PublishError, Result};
-use super::outbox::{Outbox, MAX_PAYLOAD_BYTES};
+use super::outbox::{Message, Outbox, MAX_PAYLOAD_BYTES};
 use super::payload::{kinds, EventPayload, PlotSummary, Severity, StatePayload, StatsPayload};
 use super::topics::{Status, Topics};
 use crate::config::MqttConfig;
 
 /// Largest `mqtt.max_command_bytes`.
 pub const MAX_COMMAND_BYTES_LIMIT: usize = 16 * 1024 * 1024;
-/// Largest incoming MQTT packet. MQTT 3.1.1 cannot tell the broker a limit, and rumqttc drops
-/// the connection on a larger packet, so this is set well above any command we accept: a
-/// command up to this size is read and rejected with an event (`max_command_bytes`), and the
-/// connection stays. It bounds the memory one message can take.
-const MAX_INCOMING_PACKET: usize = MAX_COMMAND_BYTES_LIMIT + 64 * 1024;
+/// Largest incoming MQTT packet: the protocol's own limit (a remaining length of at most
+/// 268 435 455 bytes plus a 5-byte fixed header). MQTT 3.1.1 cannot tell the broker a limit,
+/// and rumqttc drops the connection on a packet above its setting, so any lower setting would
+/// let one large (or retained) message keep the daemon off the broker. Every packet a broker
+/// can send is therefore read; a command above `mqtt.max_command_bytes` is then rejected with
+/// an event. Memory follows the packets actually received (the buffer grows to the largest
+/// one), not this bound.
+const MAX_INCOMING_PACKET: usize = 268_435_455 + 5;
 /// Largest outgoing MQTT packet: any outbox payload plus topic and header.
 const MAX_OUTGOING_PACKET: usize = MAX_PAYLOAD_BYTES + 64 * 1024;
 
@@ -198,8 +201,11 @@ pub struct Link {
 }
 
 enum Request {
-    Summary(Box<PlotSummary>, oneshot::Sender<Result<()>>),
+    /// A summary and, stored in the same transaction, the recorded event that goes with it.
+    Summary(Box<PlotSummary>, Option<Box<EventPayload>>, oneshot::Sender<Result<()>>),
     Event(EventPayload),
+    /// A recorded event whose sender waits until it is on disk.
+    Record(Box<EventPayload>, oneshot::Sender<Result<()>>),
     Shutdown(oneshot::Sender<Result<()>>),
 }
 
@@ -275,11 +281,29 @@ impl Publisher {
     /// it (retained, QoS 1) as soon as the broker is reachable, and again after every reconnect
     /// until the broker acknowledges it.
     pub async fn publish_summary(&self, summary: &PlotSummary) -> Result<()> {
+        self.request(|tx| Request::Summary(Box::new(summary.clone()), None, tx)).await
+    }
+
+    /// [`publish_summary`](Self::publish_summary) with a recorded event (the scan's
+    /// `scan_finished`) stored in the same outbox transaction: a crash leaves both waiting or
+    /// neither, so the night's record cannot lose the event while keeping the summary.
+    pub async fn publish_summary_with_event(&self, summary: &PlotSummary, event: EventPayload) -> Result<()> {
+        self.request(|tx| Request::Summary(Box::new(summary.clone()), Some(Box::new(event)), tx)).await
+    }
+
+    /// Stores a recorded event ([`kinds::RECORDED`]) in the outbox and returns once it is on
+    /// disk, so that a caller can order it before a state change (an event of another kind is
+    /// sent best effort, as by [`publish_event`](Self::publish_event)).
+    pub async fn record_event(&self, event: EventPayload) -> Result<()> {
+        if !kinds::is_recorded(&event.kind) {
+            return self.publish_event(event);
+        }
+        self.request(|tx| Request::Record(Box::new(event), tx)).await
+    }
+
+    async fn request(&self, make: impl FnOnce(oneshot::Sender<Result<()>>) -> Request) -> Result<()> {
         let (tx, rx) = oneshot::channel();
-        self.requests
-            .send(Request::Summary(Box::new(summary.clone()), tx))
-            .await
-            .map_err(|_| PublishError::Stopped)?;
+        self.requests.send(make(tx)).await.map_err(|_| PublishError::Stopped)?;
         rx.await.map_err(|_| PublishError::Stopped)?
     }
 
@@ -516,16 +540,21 @@ impl Worker {
 
     fn on_request(&mut self, req: Request) {
         match req {
-            Request::Summary(summary, reply) => {
-                let r = self.outbox.enqueue_summary(&self.topics, &summary).map(|_| ());
+            Request::Summary(summary, event, reply) => {
+                let r = self.store_summary(&summary, event.map(|e| *e));
                 if r.is_ok() {
                     self.refresh_outbox_len();
                 }
-                // The caller may have given up waiting; the row is stored either way.
+                // The caller may have given up waiting; the rows are stored either way.
                 let _ = reply.send(r);
                 self.send_rows();
             }
-            Request::Event(event) if kinds::is_recorded(&event.kind) => self.record_event(event),
+            Request::Record(event, reply) => {
+                let _ = reply.send(self.record_event(*event));
+            }
+            Request::Event(event) if kinds::is_recorded(&event.kind) => {
+                let _ = self.record_event(event);
+            }
             Request::Event(event) => self.send_event(&event),
             Request::Shutdown(reply) => {
                 let deadline = Instant::now() + self.opts.shutdown_timeout;
@@ -554,22 +583,46 @@ impl Worker {
         }
     }
 
-    /// Stores a recorded event in the outbox (it leaves on PUBACK, as summaries do); if the
-    /// outbox cannot take it, it is still sent best effort.
-    fn record_event(&mut self, mut event: EventPayload) {
+    /// The outbox id of a recorded event: its own `msg_id`, else a new
+    /// `<client_id>:event:<ms>:<n>`.
+    fn event_msg_id(&mut self, event: &mut EventPayload) -> String {
         self.events_recorded += 1;
         let n = self.events_recorded;
         let ms = event.at.unix_timestamp_nanos() / 1_000_000;
-        let id =
-            event.msg_id.get_or_insert_with(|| format!("{}:event:{ms}:{n}", self.opts.client_id)).clone();
+        event.msg_id.get_or_insert_with(|| format!("{}:event:{ms}:{n}", self.opts.client_id)).clone()
+    }
+
+    /// Stores a summary and the recorded event that goes with it in one transaction.
+    fn store_summary(&mut self, summary: &PlotSummary, event: Option<EventPayload>) -> Result<()> {
+        let topic = self.topics.summary(&summary.plot_id)?;
+        let payload = summary.to_json();
+        let mut rows =
+            vec![Message { msg_id: &summary.msg_id, topic: &topic, payload: &payload, retain: true }];
+        let stored_event = event.map(|mut e| {
+            let id = self.event_msg_id(&mut e);
+            (id, e.to_json())
+        });
+        let events_topic = self.topics.events();
+        if let Some((id, json)) = &stored_event {
+            rows.push(Message { msg_id: id, topic: &events_topic, payload: json, retain: false });
+        }
+        self.outbox.enqueue_all(&rows).map(|_| ())
+    }
+
+    /// Stores a recorded event in the outbox (it leaves on PUBACK, as summaries do); if the
+    /// outbox cannot take it, it is still sent best effort and the error returned.
+    fn record_event(&mut self, mut event: EventPayload) -> Result<()> {
+        let id = self.event_msg_id(&mut event);
         match self.outbox.enqueue(&id, &self.topics.events(), &event.to_json(), false) {
             Ok(_) => {
                 self.refresh_outbox_len();
                 self.send_rows();
+                Ok(())
             }
             Err(e) => {
                 tracing::warn!("event {} not stored ({e}); sending it best effort", event.kind);
                 self.send_event(&event);
+                Err(e)
             }
         }
     }

@@ -64,6 +64,15 @@ pub struct OutboxEntry {
     pub enqueued_at: String,
 }
 
+/// One message to store ([`Outbox::enqueue_all`]).
+#[derive(Clone, Copy, Debug)]
+pub struct Message<'a> {
+    pub msg_id: &'a str,
+    pub topic: &'a str,
+    pub payload: &'a [u8],
+    pub retain: bool,
+}
+
 /// The outbox database.
 pub struct Outbox {
     conn: Connection,
@@ -102,25 +111,44 @@ impl Outbox {
     /// Stores a message durably and returns its row id. A message with the same `msg_id`
     /// already waiting is replaced (same row id, next revision).
     pub fn enqueue(&mut self, msg_id: &str, topic: &str, payload: &[u8], retain: bool) -> Result<i64> {
-        if payload.len() > MAX_PAYLOAD_BYTES {
-            return Err(PublishError::outbox(
-                &self.path,
-                format!(
-                    "payload of {msg_id:?} is {} bytes, at most {MAX_PAYLOAD_BYTES} allowed",
-                    payload.len()
-                ),
-            ));
+        Ok(self.enqueue_all(&[Message { msg_id, topic, payload, retain }])?[0])
+    }
+
+    /// Stores several messages in one transaction: after a crash either all of them are
+    /// waiting or none is (a summary and the `scan_finished` event of the same scan).
+    pub fn enqueue_all(&mut self, messages: &[Message<'_>]) -> Result<Vec<i64>> {
+        for m in messages {
+            if m.payload.len() > MAX_PAYLOAD_BYTES {
+                return Err(PublishError::outbox(
+                    &self.path,
+                    format!(
+                        "payload of {:?} is {} bytes, at most {MAX_PAYLOAD_BYTES} allowed",
+                        m.msg_id,
+                        m.payload.len()
+                    ),
+                ));
+            }
         }
-        self.conn
-            .query_row(
-                "INSERT INTO outbox (msg_id, topic, payload, retain, enqueued_at) VALUES (?1, ?2, ?3, ?4, ?5)
-                 ON CONFLICT (msg_id) DO UPDATE SET topic = excluded.topic, payload = excluded.payload,
-                     retain = excluded.retain, enqueued_at = excluded.enqueued_at, revision = revision + 1
-                 RETURNING id",
-                params![msg_id, topic, payload, retain, rfc3339_now()],
-                |r| r.get(0),
-            )
-            .map_err(|e| self.err("cannot insert", e))
+        let tx = self
+            .conn
+            .transaction()
+            .map_err(|e| PublishError::outbox(&self.path, format!("cannot begin: {e}")))?;
+        let mut ids = Vec::with_capacity(messages.len());
+        for m in messages {
+            let id = tx
+                .query_row(
+                    "INSERT INTO outbox (msg_id, topic, payload, retain, enqueued_at) VALUES (?1, ?2, ?3, ?4, ?5)
+                     ON CONFLICT (msg_id) DO UPDATE SET topic = excluded.topic, payload = excluded.payload,
+                         retain = excluded.retain, enqueued_at = excluded.enqueued_at, revision = revision + 1
+                     RETURNING id",
+                    params![m.msg_id, m.topic, m.payload, m.retain, rfc3339_now()],
+                    |r| r.get(0),
+                )
+                .map_err(|e| PublishError::outbox(&self.path, format!("cannot insert: {e}")))?;
+            ids.push(id);
+        }
+        tx.commit().map_err(|e| PublishError::outbox(&self.path, format!("cannot commit: {e}")))?;
+        Ok(ids)
     }
 
     /// Stores a plot summary for its retained `plot/<plot_id>/summary` topic.
@@ -259,6 +287,28 @@ mod tests {
         let e = o.enqueue("big", "t", &vec![b'x'; MAX_PAYLOAD_BYTES + 1], true).unwrap_err().to_string();
         assert!(e.contains("at most 262144"), "{e}");
         assert!(o.is_empty().unwrap());
+    }
+
+    /// Guards issue 17: a summary and its `scan_finished` are stored together or not at all.
+    #[test]
+    fn enqueue_all_stores_every_message_or_none() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut o = Outbox::open(dir.path().join("o.db")).unwrap();
+        // A fault injected inside the transaction, at the second row.
+        o.conn
+            .execute_batch(
+                "CREATE TEMP TRIGGER fail_b BEFORE INSERT ON outbox WHEN NEW.msg_id = 'b'
+                 BEGIN SELECT RAISE(ABORT, 'injected'); END;",
+            )
+            .unwrap();
+        let msg = |id| Message { msg_id: id, topic: "t", payload: b"x", retain: false };
+        let e = o.enqueue_all(&[msg("a"), msg("b")]).unwrap_err().to_string();
+        assert!(e.contains("injected"), "{e}");
+        assert!(o.is_empty().unwrap(), "the first row was rolled back");
+        o.conn.execute_batch("DROP TRIGGER fail_b").unwrap();
+        let ids = o.enqueue_all(&[msg("a"), msg("b")]).unwrap();
+        assert_eq!(ids.len(), 2);
+        assert_eq!(o.len().unwrap(), 2);
     }
 
     #[test]

@@ -181,6 +181,12 @@ impl EventPayload {
         EventPayload { kind: kind.into(), severity, message: message.into(), at: now_utc(), msg_id: None }
     }
 
+    /// The same event with a stable `msg_id` (consumers de-duplicate on it).
+    pub fn with_msg_id(mut self, msg_id: impl Into<String>) -> EventPayload {
+        self.msg_id = Some(msg_id.into());
+        self
+    }
+
     /// JSON payload.
     pub fn to_json(&self) -> Vec<u8> {
         serde_json::to_vec(self).expect("event serializes")

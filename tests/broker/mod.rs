@@ -41,11 +41,25 @@ impl Broker {
 
     /// On a given port (a restarted broker keeps its clients' URL).
     pub fn start_on(port: u16) -> Broker {
+        Broker::start_with(port, "persistence false\n")
+    }
+
+    /// On `port` with persistence in `data` (made writable for the `mosquitto` user the broker
+    /// drops to when started as root): persistent sessions and their queued QoS 1 messages
+    /// survive a [`stop`](Self::stop) and the next start on the same folder.
+    pub fn start_persistent(port: u16, data: &Path) -> Broker {
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::create_dir_all(data).unwrap();
+        std::fs::set_permissions(data, std::fs::Permissions::from_mode(0o777)).unwrap();
+        Broker::start_with(port, &format!("persistence true\npersistence_location {}/\n", data.display()))
+    }
+
+    fn start_with(port: u16, extra: &str) -> Broker {
         let dir = tempfile::tempdir().unwrap();
         let conf = dir.path().join("mosquitto.conf");
         std::fs::write(
             &conf,
-            format!("listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\nlog_dest stderr\n"),
+            format!("listener {port} 127.0.0.1\nallow_anonymous true\n{extra}log_dest stderr\n"),
         )
         .unwrap();
         let log = File::create(dir.path().join("mosquitto.log")).unwrap();
@@ -83,6 +97,16 @@ impl Broker {
     pub fn kill(&mut self) {
         if let Some(mut c) = self.child.take() {
             let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+impl Broker {
+    /// SIGTERM, then waits: the broker closes its connections and saves its persistence.
+    pub fn stop(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = Command::new("kill").args(["-TERM", &c.id().to_string()]).status();
             let _ = c.wait();
         }
     }

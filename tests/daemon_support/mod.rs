@@ -112,6 +112,12 @@ pub fn wheatd() -> Command {
     c
 }
 
+/// `wheatd run --config <config>`, its log appended to `log`.
+pub fn start_daemon(config: &Path, log: &Path) -> Child {
+    let log = std::fs::OpenOptions::new().create(true).append(true).open(log).unwrap();
+    wheatd().args(["run", "--config"]).arg(config).stderr(Stdio::from(log)).spawn().unwrap()
+}
+
 /// A `tiny` simulated rig config under `root` for broker `url`, `capture` appended.
 pub fn write_config(root: &Path, url: &str, extra: &str) -> PathBuf {
     write_preset_config(wheat3dgs::sim::Preset::Tiny, 5, root, url, extra)
