@@ -35,8 +35,9 @@ fn trainer(cfg: &TrainConfig) -> Trainer<CpuBackend> {
 
 #[test]
 fn training_on_tiny_lowers_the_loss_and_reaches_the_stated_held_out_psnr() {
-    // 300 steps (2 densification rounds). Measured on this dataset (seed 1): held-out PSNR
-    // 27.49 dB, SSIM 0.71, loss 0.231 (first epoch) -> 0.082 (last); a constant image of each
+    // 300 steps (2 densification rounds, no opacity reset since the schedule keeps one only
+    // with densification to follow: 27.49 dB with the 3 resets of before). Measured on this
+    // dataset (seed 1): held-out PSNR 28.33 dB, loss 0.231 (first epoch) -> 0.069 (last); a constant image of each
     // view's mean colour scores 23.70 dB. Asserted: PSNR >= 25 dB and >= 2 dB above the
     // constant image, and the last epoch's loss below 60 % of the first's.
     let cfg = TrainConfig { seed: 1, ..TrainConfig::for_steps(300) };
@@ -64,6 +65,34 @@ fn training_on_tiny_lowers_the_loss_and_reaches_the_stated_held_out_psnr() {
     assert!(mean_psnr >= 25.0 && mean_psnr >= constant + 2.0, "PSNR {mean_psnr} (constant {constant})");
 }
 
+/// Guards issue 18 (4): a run of any length ends better than its first step. A 20-step run
+/// once reset opacity three times (the compressed reset interval was 4 steps) and ended at
+/// held-out PSNR 7.60 against 10.69 after one step; the compressed schedule now resets only
+/// with densification rounds to follow (`MIN_ROUNDS_PER_RESET`). Asserted for 5 to 300 steps:
+/// held-out PSNR above the 1-step run's, and the last epoch's mean loss below the first step's.
+#[test]
+fn short_runs_end_better_than_their_first_step() {
+    let run = |steps: u64| {
+        let cfg = TrainConfig { seed: 1, ..TrainConfig::for_steps(steps) };
+        let mut t = trainer(&cfg);
+        let mut first = None;
+        t.run(|s| {
+            first.get_or_insert(s.loss);
+        })
+        .unwrap();
+        let evals = t.evaluate().unwrap();
+        let psnr = evals.iter().map(|(q, _)| q.psnr).sum::<f32>() / evals.len() as f32;
+        (psnr, first.unwrap(), t.recent_loss(), t.densify_totals().opacity_resets)
+    };
+    let (psnr_1, loss_1, _, _) = run(1);
+    for steps in [5, 20, 50, 300] {
+        let (psnr, _, recent, resets) = run(steps);
+        eprintln!("{steps} steps: held-out PSNR {psnr:.2} dB (1 step: {psnr_1:.2}), loss {loss_1:.4} -> {recent:.4}, {resets} opacity resets");
+        assert!(psnr > psnr_1, "{steps} steps: PSNR {psnr} not above 1 step's {psnr_1}");
+        assert!(recent < loss_1, "{steps} steps: loss {recent} not below the first step's {loss_1}");
+    }
+}
+
 /// `false` (with a note) when `WHEAT_SKIP_VULKAN=1`, as in `tests/vulkan_kernels.rs`.
 fn vulkan_wanted() -> bool {
     if std::env::var("WHEAT_SKIP_VULKAN").as_deref() == Ok("1") {
@@ -76,8 +105,8 @@ fn vulkan_wanted() -> bool {
 #[test]
 fn vulkan_training_on_tiny_lowers_the_loss_and_reaches_the_stated_held_out_psnr() {
     // The CPU test's run (300 steps, seed 1) on the Vulkan backend (lavapipe in CI): the same
-    // thresholds. Measured on lavapipe: held-out PSNR 27.49 dB, loss 0.2311 -> 0.0816, 12 608
-    // Gaussians (CPU: 27.49 dB, 0.231 -> 0.082; they differ by float summation order only).
+    // thresholds. Measured on lavapipe: held-out PSNR 28.30 dB, loss 0.2311 -> 0.0698, 14 498
+    // Gaussians (CPU: 28.33 dB, 0.231 -> 0.069; they differ by float summation order only).
     if !vulkan_wanted() {
         return;
     }

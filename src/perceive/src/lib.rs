@@ -446,11 +446,22 @@ pub struct DetectReport {
 /// Views are processed in the dataset's order, one after another (the ONNX sessions and the
 /// classical detector are parallel inside), so the output is deterministic.
 pub fn detect_dataset(root: &Path, cfg: &PerceiveConfig) -> Result<DetectReport, PerceiveError> {
+    detect_dataset_into(root, root, cfg)
+}
+
+/// [`detect_dataset`] writing its `masks/` under `masks_root` instead of the dataset (what
+/// `wheatd process` does: detections belong to its result folder; the dataset is only read).
+pub fn detect_dataset_into(
+    root: &Path,
+    masks_root: &Path,
+    cfg: &PerceiveConfig,
+) -> Result<DetectReport, PerceiveError> {
     let t0 = Instant::now();
     let ds = Dataset::open(root)?;
     let mut detector = build_detector(cfg)?;
     let mut segmenter = build_segmenter(cfg)?;
-    let writer = DatasetWriter::create(root)?;
+    let writer =
+        if masks_root == root { DatasetWriter::create(root)? } else { DatasetWriter::masks_at(masks_root) };
     let mut views = Vec::with_capacity(ds.views.len());
     let mut total: Option<MatchStats> = None;
     for v in &ds.views {
@@ -463,7 +474,7 @@ pub fn detect_dataset(root: &Path, cfg: &PerceiveConfig) -> Result<DetectReport,
             None => writer.remove_weight_masks(&v.name)?,
         }
         if cfg.overlay {
-            let path = root.join("masks/overlay").join(format!("{}.png", v.name));
+            let path = masks_root.join("masks/overlay").join(format!("{}.png", v.name));
             overlay::write_overlay(&path, &img, &vm)?;
         }
         let score = match ds.gt_masks(&v.name)? {

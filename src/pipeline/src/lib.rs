@@ -11,7 +11,7 @@
 //! # Stages and what they write
 //! | stage      | writes                                                                 |
 //! |------------|------------------------------------------------------------------------|
-//! | `detect`   | `DATASET/masks/<view>.json` (+ overlays, + `masks/weight/` from the classical detector: the set that weights training), `detect.json` |
+//! | `detect`   | `masks/<view>.json` of the result (+ overlays, + `masks/weight/` from the classical detector: the set that weights training; the dataset is never written), `detect.json` |
 //! | `train`    | `train/gaussians.ply`, `train/metrics.json`, `train/renders/<view>.png`|
 //! | `segment`  | `gaussians.ply` (+ `instance`), `heads/<id>.ply`, `instance_masks/`, `segmentation.{csv,json}` |
 //! | `traits`   | `heads.csv`, `rows.csv`                                                |
@@ -47,7 +47,7 @@ use wheat3dgs_core::store::atomic::{read_json, write_json};
 use wheat3dgs_core::store::dataset::Dataset;
 use wheat3dgs_core::store::heads::{read_heads_csv, write_heads_csv, HeadRecord};
 use wheat3dgs_core::store::StoreError;
-use wheat3dgs_perceive::{detect_dataset, PerceiveConfig, PerceiveError};
+use wheat3dgs_perceive::{detect_dataset_into, PerceiveConfig, PerceiveError};
 use wheat3dgs_phenotype::{batch, rows as prow, HeadCloud, PhenotypeError, TraitParams};
 use wheat3dgs_segment3d::{SegmentError, SegmentParams, SegmentationReport};
 use wheat3dgs_splat::ply::load_ply;
@@ -417,6 +417,7 @@ pub fn process(dataset: &Path, out: &Path, opts: &ProcessOptions) -> Result<Proc
 
     let dataset_files = run.dataset_inputs()?;
     let detect = run.stage(Stage::Detect, run.detect_inputs(&dataset_files)?, |r| r.detect())?;
+    run.use_detected_masks()?;
     let mut train_inputs = run.train_inputs(&dataset_files);
     if opts.train.head_weight != 1.0 {
         // Head-weighted training reads the detected masks.
@@ -587,6 +588,8 @@ impl Run<'_> {
     }
 
     fn detect(&mut self) -> Result<Vec<(Root, String)>, PipelineError> {
+        // The dataset's own masks decide reuse (not an earlier detection of this result).
+        self.ds = Dataset::open(&self.ds.root).map_err(PipelineError::Dataset)?;
         let have_all = self.opts.reuse_masks && {
             let mut all = true;
             for v in self.train_views() {
@@ -599,24 +602,36 @@ impl Run<'_> {
             tracing::info!("reusing the dataset's masks (reuse_masks)");
             write_json(self.out.join("detect.json"), &DetectRecord::Reused { reused_masks: true })?;
         } else {
-            let report = detect_dataset(&self.ds.root, &self.opts.perceive)?;
+            // Detections belong to this result: the dataset is only read (two results of one
+            // dataset never see each other's masks).
+            let report = detect_dataset_into(&self.ds.root, &self.out, &self.opts.perceive)?;
             write_json(self.out.join("detect.json"), &DetectRecord::Detected(report))?;
-            // Re-open: the dataset now indexes the masks it has.
-            self.ds = Dataset::open(&self.ds.root).map_err(PipelineError::Dataset)?;
         }
         outs.push((Root::Result, "detect.json".to_string()));
-        for rel in manifest::files_in(&self.ds.root, "masks", "json")? {
-            outs.push((Root::Dataset, rel));
+        self.use_detected_masks()?;
+        let (root, base) = if have_all { (Root::Dataset, &self.ds.root) } else { (Root::Result, &self.out) };
+        for rel in manifest::files_in(base, "masks", "json")? {
+            outs.push((root, rel));
         }
-        for rel in
-            manifest::files_in(&self.ds.root, wheat3dgs_core::store::dataset::WEIGHT_MASKS_DIR, "json")?
-        {
-            outs.push((Root::Dataset, rel));
+        for rel in manifest::files_in(base, wheat3dgs_core::store::dataset::WEIGHT_MASKS_DIR, "json")? {
+            outs.push((root, rel));
         }
-        for rel in manifest::files_in(&self.ds.root, "masks", "png")? {
-            outs.push((Root::Dataset, rel));
+        if have_all {
+            for rel in manifest::files_in(base, "masks", "png")? {
+                outs.push((root, rel));
+            }
         }
         Ok(outs)
+    }
+
+    /// Points the dataset's masks at this result's `masks/` when the detector ran here (also
+    /// when the detect stage was current and skipped).
+    fn use_detected_masks(&mut self) -> Result<(), PipelineError> {
+        let path = self.out.join("detect.json");
+        if path.is_file() && matches!(read_json(&path)?, DetectRecord::Detected(_)) {
+            self.ds = self.ds.clone().with_masks_at(&self.out);
+        }
+        Ok(())
     }
 
     fn train(&mut self) -> Result<Vec<(Root, String)>, PipelineError> {
@@ -628,7 +643,8 @@ impl Run<'_> {
         let reused = matches!(read_json(self.out.join("detect.json"))?, DetectRecord::Reused { .. });
         let cfg =
             TrainConfig { weight_masks: self.opts.train.weight_masks && !reused, ..self.opts.train.clone() };
-        let m = train::train(&self.ds.root, &dir, &cfg, self.opts.backend, |s| {
+        let auto = wheat3dgs_splat::vulkan::DeviceSelector::Auto;
+        let m = train::train_dataset(self.ds.clone(), &dir, &cfg, self.opts.backend, &auto, |s| {
             if s.step % every == 0 || s.step == steps {
                 tracing::info!(step = s.step, steps, loss = s.loss, gaussians = s.gaussians, "training");
             }

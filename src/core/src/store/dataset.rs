@@ -83,6 +83,12 @@ impl DatasetWriter {
         Ok(Self { root })
     }
 
+    /// A writer of the masks made for a dataset into another folder (a result folder's
+    /// `masks/`, see [`Dataset::with_masks_at`]): nothing is created until written.
+    pub fn masks_at(root: impl AsRef<Path>) -> Self {
+        Self { root: root.as_ref().to_path_buf() }
+    }
+
     pub fn root(&self) -> &Path {
         &self.root
     }
@@ -188,6 +194,10 @@ pub struct Dataset {
     image_names: BTreeMap<String, String>,
     /// View name → release-layout mask PNGs `(NNN, path)`, sorted by NNN.
     release_masks: BTreeMap<String, Vec<(u32, PathBuf)>>,
+    /// Folder whose `masks/` holds the instance masks read by [`masks`](Self::masks) and
+    /// [`weight_masks`](Self::weight_masks): the dataset itself, or a result folder that
+    /// holds detections made for it ([`with_masks_at`](Self::with_masks_at)).
+    masks_root: PathBuf,
 }
 
 impl Dataset {
@@ -222,7 +232,34 @@ impl Dataset {
         let plot_path = root.join("plot.json");
         let plot = if plot_path.exists() { Some(PlotInfo::read(&plot_path)?) } else { None };
         let release_masks = index_release_masks(&root.join("masks"), &model.views, &model.image_names)?;
-        Ok(Dataset { root, views: model.views, points3d: model.points, plot, image_names, release_masks })
+        let masks_root = root.clone();
+        Ok(Dataset {
+            root,
+            views: model.views,
+            points3d: model.points,
+            plot,
+            image_names,
+            release_masks,
+            masks_root,
+        })
+    }
+
+    /// The same dataset with its instance masks (`masks/<view>.json`, `masks/weight/`) read
+    /// from `dir` instead: detections that `wheatd process` made into its result folder,
+    /// leaving the dataset untouched. The dataset's own masks (release-layout PNGs included)
+    /// are then not used; ground truth still comes from the dataset.
+    pub fn with_masks_at(mut self, dir: impl Into<PathBuf>) -> Dataset {
+        self.masks_root = dir.into();
+        if self.masks_root != self.root {
+            self.release_masks.clear();
+        }
+        self
+    }
+
+    /// The folder whose `masks/` the instance masks are read from (the dataset's root unless
+    /// [`with_masks_at`](Self::with_masks_at) says otherwise).
+    pub fn masks_root(&self) -> &Path {
+        &self.masks_root
     }
 
     /// The view called `name`.
@@ -266,9 +303,9 @@ impl Dataset {
     }
 
     /// Reads `<dir>/<view>.json`, checking it belongs to `view` and has its size.
-    fn read_view_masks(&self, dir: &str, view: &str) -> Result<Option<ViewMasks>> {
+    fn read_view_masks(&self, base: &Path, dir: &str, view: &str) -> Result<Option<ViewMasks>> {
         let v = self.view_or_err(view)?;
-        let path = self.root.join(dir).join(format!("{view}.json"));
+        let path = base.join(dir).join(format!("{view}.json"));
         if !path.exists() {
             return Ok(None);
         }
@@ -295,7 +332,7 @@ impl Dataset {
     /// Instance masks of `view`: `masks/<view>.json`, else the release layout's PNG masks
     /// converted, else `None`.
     pub fn masks(&self, view: &str) -> Result<Option<ViewMasks>> {
-        if let Some(m) = self.read_view_masks("masks", view)? {
+        if let Some(m) = self.read_view_masks(&self.masks_root, "masks", view)? {
             return Ok(Some(m));
         }
         let Some(files) = self.release_masks.get(view) else {
@@ -333,12 +370,12 @@ impl Dataset {
     /// by the classical detector: a superset of `masks/<view>.json` down to a lower region
     /// score), which weight the training loss; `None` when absent.
     pub fn weight_masks(&self, view: &str) -> Result<Option<ViewMasks>> {
-        self.read_view_masks(WEIGHT_MASKS_DIR, view)
+        self.read_view_masks(&self.masks_root, WEIGHT_MASKS_DIR, view)
     }
 
     /// Ground-truth masks of `view` (`gt/masks/<view>.json`), `None` when absent.
     pub fn gt_masks(&self, view: &str) -> Result<Option<ViewMasks>> {
-        self.read_view_masks("gt/masks", view)
+        self.read_view_masks(&self.root, "gt/masks", view)
     }
 
     /// Ground-truth heads (`gt/heads.csv`), `None` when absent.

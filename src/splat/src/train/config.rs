@@ -21,11 +21,23 @@
 //! Gaussians to 139 000 (on 160x121 images). A short run therefore densifies fewer times
 //! (`--steps 2000`: 14 rounds instead of 105) and ends with fewer Gaussians.
 //! Learning rates, thresholds and every other value are not step counts and stay as they are.
+//!
+//! An **opacity reset** only pays off when densification rounds follow it (it pushes every
+//! opacity down to 0.01 and lets pruning remove what does not come back): the compressed reset
+//! interval is therefore at least [`MIN_ROUNDS_PER_RESET`] densification intervals (200 steps),
+//! and the trainer skips a reset with no densification round after it before densification
+//! ends. A run shorter than that never resets, so any step count improves on its first step
+//! (a 20-step run once reset three times and ended below its first step's held-out PSNR).
+//! From 1 000 steps on the schedule is unchanged by this rule.
 
 use crate::adam::{AdamConfig, LearningRates};
 use crate::render::RenderOptions;
 
 use super::TrainError;
+
+/// A compressed opacity-reset interval is at least this many densification intervals (module
+/// docs, "Short runs").
+pub const MIN_ROUNDS_PER_RESET: u64 = 2;
 
 /// Steps of the reference run; [`TrainConfig::for_steps`] compresses schedules relative to it.
 pub const REFERENCE_STEPS: u64 = 15_000;
@@ -182,7 +194,9 @@ impl TrainConfig {
         let d = &mut self.densify;
         d.from_step = s(d.from_step);
         d.until_step = s(d.until_step);
-        d.opacity_reset_interval = s(d.opacity_reset_interval);
+        // A reset is only worth its cost when densification rounds follow to recover from it
+        // (the reference runs 30 between two resets): never fewer than MIN_ROUNDS_PER_RESET.
+        d.opacity_reset_interval = s(d.opacity_reset_interval).max(MIN_ROUNDS_PER_RESET * d.interval);
         self.sh_degree_interval = s(self.sh_degree_interval);
         self.position_lr_steps = s(self.position_lr_steps);
     }
@@ -315,9 +329,15 @@ mod tests {
         // Not step counts: unchanged.
         assert_eq!(d.grad_threshold, 2e-4);
         assert_eq!(d.max_screen_size, Some(20.0));
-        // Very short runs never get a zero step count.
+        // Very short runs never get a zero step count, and reset opacity no more often than
+        // every two densification intervals.
         let c = TrainConfig::for_steps(3);
-        assert_eq!((c.densify.from_step, c.densify.opacity_reset_interval, c.sh_degree_interval), (1, 1, 1));
+        assert_eq!(
+            (c.densify.from_step, c.densify.opacity_reset_interval, c.sh_degree_interval),
+            (1, 200, 1)
+        );
+        assert_eq!(TrainConfig::for_steps(1_000).densify.opacity_reset_interval, 200);
+        assert_eq!(TrainConfig::for_steps(500).densify.opacity_reset_interval, 200);
         assert!(c.validate().is_ok());
     }
 

@@ -380,7 +380,9 @@ impl<B: Backend> Trainer<B> {
         let d = self.config.densify;
         let densifying = step < d.until_step;
         let densify_now = densifying && step > d.from_step && step.is_multiple_of(d.interval);
-        let reset_now = densifying && step.is_multiple_of(d.opacity_reset_interval);
+        // A reset needs a densification round after it, before densification ends (config docs).
+        let reset_now =
+            densifying && step.is_multiple_of(d.opacity_reset_interval) && step + d.interval < d.until_step;
         // At densification steps the model is densified in place of the optimiser step (the
         // reference's optimiser has no gradients for the new tensors then).
         let loss = self
@@ -617,10 +619,24 @@ pub fn train_on(
     device: &crate::vulkan::DeviceSelector,
     on_step: impl FnMut(&StepInfo),
 ) -> Result<TrainMetrics, TrainError> {
+    config.validate()?;
+    let ds = Dataset::open(dataset_dir)?;
+    train_dataset(ds, out_dir, config, backend, device, on_step)
+}
+
+/// [`train_on`] on an opened dataset (whose masks may come from elsewhere,
+/// [`Dataset::with_masks_at`]).
+pub fn train_dataset(
+    ds: Dataset,
+    out_dir: &Path,
+    config: &TrainConfig,
+    backend: BackendKind,
+    device: &crate::vulkan::DeviceSelector,
+    on_step: impl FnMut(&StepInfo),
+) -> Result<TrainMetrics, TrainError> {
     use crate::vulkan::{DeviceSelector, VulkanError};
     let start = Instant::now();
     config.validate()?;
-    let ds = Dataset::open(dataset_dir)?;
     let init = initial_gaussians(&ds, config)?;
     let source = init.source;
     let cpu = |ds: Dataset, g: Gaussians, on_step| {

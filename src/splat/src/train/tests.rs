@@ -152,7 +152,13 @@ fn sh_degree_follows_the_compressed_schedule() {
 fn opacity_reset_caps_opacities_and_zeroes_their_moments() {
     let (_d, ds) = scene(true, true);
     let mut cfg = TrainConfig::for_steps(20);
-    cfg.densify = DensifyConfig { from_step: 100, until_step: 100, opacity_reset_interval: 7, ..cfg.densify };
+    cfg.densify = DensifyConfig {
+        from_step: 100,
+        until_step: 100,
+        interval: 10,
+        opacity_reset_interval: 7,
+        ..cfg.densify
+    };
     cfg.init_opacity = 0.5;
     let mut t = trainer(&ds, &cfg);
     for _ in 0..6 {
