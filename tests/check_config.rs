@@ -68,13 +68,17 @@ fn each_bad_value_is_named_by_its_key_path() {
 fn several_errors_give_one_line_each() {
     let text = demo().replacen("steps = 2000", "steps = 0", 1).replacen(
         "seed = 1\n",
-        "seed = 1\nmax_concurrent = 0\n",
+        "seed = 1\nmax_concurrent = 0\neval_every = 1\n",
         1,
     );
     let (code, out, _) = run(&text);
     assert_eq!(code, 2);
-    assert_eq!(out.lines().count(), 2, "{out}");
+    assert_eq!(out.lines().count(), 3, "{out}");
     assert!(out.contains("pipeline.steps") && out.contains("pipeline.max_concurrent"), "{out}");
+    assert!(
+        out.contains("pipeline.eval_every: expected 0 (the default rule) or an interval >= 2, found 1"),
+        "{out}"
+    );
 }
 
 /// One error in every section, `[pipeline.perceive]` included: every one is reported, one line

@@ -90,6 +90,7 @@ fn process_on_tiny_writes_every_contract_file() {
         serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
     assert_eq!(m["schema"], "wheat3dgs.metrics/1");
     assert_eq!(m["nvs"]["views"].as_array().unwrap().len(), 6);
+    assert_eq!(m["nvs"]["eval_split"], "rig cameras 11 and 12 at every position");
     let stages: Vec<&str> =
         m["timings"].as_array().unwrap().iter().map(|t| t["stage"].as_str().unwrap()).collect();
     assert_eq!(stages, ["detect", "train", "segment", "traits", "summary"]);

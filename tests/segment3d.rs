@@ -415,7 +415,7 @@ fn end_to_end_on_tiny_with_ground_truth_masks() {
         wheat3dgs::store::ply::read_ply_points(out.join("heads").join(format!("{}.ply", h.id))).unwrap();
     assert_eq!(pts.len(), h.n_gaussians);
     assert_eq!(pts, seg.head_points(&g, h.id));
-    let held_out: Vec<String> = ds.views.iter().filter(|v| v.is_held_out()).map(|v| v.name.clone()).collect();
+    let held_out: Vec<String> = ds.held_out_views().map(|v| v.name.clone()).collect();
     assert_eq!(held_out.len(), 6);
     for v in &held_out {
         assert!(out.join("instance_masks").join(format!("{v}.json")).is_file(), "{v}");
@@ -651,7 +651,7 @@ fn figures() {
     let (mut t_one, mut t_box, mut t_full, mut n_masks) = (0.0, 0.0, 0.0, 0usize);
     let mut worst = 0.0f32;
     let mut largest = 0.0f32;
-    for v in ds.views.iter().filter(|v| !v.is_held_out()).take(3) {
+    for v in ds.training_views().take(3) {
         let cam = SplatCamera::from_view(v).unwrap();
         let vb = ViewBuffers::new(&g, &cam, &o).unwrap();
         let gm = ds.gt_masks(&v.name).unwrap().unwrap();

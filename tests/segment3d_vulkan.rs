@@ -405,7 +405,7 @@ fn figures() {
     );
     let o = opts();
     let (mut t_cpu, mut t_up, mut t_gpu, mut n_isect) = (0.0, 0.0, 0.0, 0usize);
-    let views: Vec<_> = ds.views.iter().filter(|v| !v.is_held_out()).take(3).collect();
+    let views: Vec<_> = ds.training_views().take(3).collect();
     for v in &views {
         let cam = SplatCamera::from_view(v).unwrap();
         let vb = ViewBuffers::new(&g, &cam, &o).unwrap();

@@ -67,7 +67,7 @@ fn the_dataset_reads_back_with_36_views_and_ground_truth() {
     simulate(dir.path(), 1);
     let ds = Dataset::open(dir.path()).unwrap();
     assert_eq!(ds.views.len(), 36);
-    assert_eq!(ds.views.iter().filter(|v| v.is_held_out()).count(), 6);
+    assert_eq!(ds.held_out_views().count(), 6);
     let plot = ds.plot.as_ref().expect("plot.json");
     assert_eq!(plot.rows.len(), 6);
     assert!(!ds.points3d.is_empty());

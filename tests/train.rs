@@ -348,7 +348,11 @@ fn cli_writes_the_ply_the_metrics_and_the_held_out_renders() {
     assert_eq!(m["seed"], 5);
     assert_eq!(m["gaussians"], 3000);
     assert_eq!(m["held_out"].as_array().unwrap().len(), 6);
-    // 20 steps compress the opacity reset to every 4 steps: the renders are dark, only finite.
+    assert_eq!(m["eval_split"], "rig cameras 11 and 12 at every position");
+    assert!(
+        stdout.contains("held out (rig cameras 11 and 12 at every position): 6 of 36 views: p1_c11"),
+        "{stdout}"
+    );
     assert!(m["psnr"].as_f64().unwrap() > 0.0 && m["ssim"].as_f64().is_some());
     assert!(m["peak_rss_bytes"].as_u64().unwrap() > 0 && m["final_loss"].as_f64().is_some());
     for p in 1..=3 {
@@ -363,6 +367,74 @@ fn cli_writes_the_ply_the_metrics_and_the_held_out_renders() {
     assert_eq!(lines.len(), 10, "{err}");
     assert!(lines[9].contains("step 20/20: loss ") && lines[9].contains("3000 Gaussians"), "{err}");
     assert!(!err.contains("[="), "{err}");
+}
+
+/// A copy of `tiny` as a COLMAP folder that no rig wrote: images named `IMG_<n>.png` with `n`
+/// running backwards (so name order is not the model's listing order).
+fn foreign_copy(to: &Path) {
+    copy_dir(tiny(), to);
+    let images = to.join("sparse/0/images.txt");
+    let mut text = std::fs::read_to_string(&images).unwrap();
+    let ds = Dataset::open(tiny()).unwrap();
+    for (i, v) in ds.views.iter().enumerate() {
+        let new = format!("IMG_{:04}.png", 100 - i);
+        text = text.replace(&format!(" {}.png", v.name), &format!(" {new}"));
+        std::fs::rename(to.join(format!("images/{}.png", v.name)), to.join("images").join(&new)).unwrap();
+    }
+    std::fs::write(&images, text).unwrap();
+    for f in ["transforms.json", "plot.json"] {
+        let _ = std::fs::remove_file(to.join(f));
+    }
+    std::fs::remove_dir_all(to.join("gt")).unwrap();
+}
+
+/// Guards issue 18 (2): a dataset with foreign view names holds out one view in 8 by name (it
+/// once held out the 11th and 12th of the listing, silently), `--eval-every N` sets the
+/// interval, and the rule and the held-out names are printed and written into metrics.json.
+#[test]
+fn eval_split_of_a_foreign_colmap_folder_is_every_nth_by_name_and_reported() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds_dir = dir.path().join("foreign");
+    foreign_copy(&ds_dir);
+    let ds = Dataset::open(&ds_dir).unwrap();
+    let mut names: Vec<String> = ds.views.iter().map(|v| v.name.clone()).collect();
+    names.sort();
+    for (every, flag) in [(8, None), (6, Some("6"))] {
+        let out = dir.path().join(format!("r{every}"));
+        let mut args =
+            vec!["train", ds_dir.to_str().unwrap(), "--out", out.to_str().unwrap(), "--steps", "2"];
+        if let Some(f) = flag {
+            args.extend(["--eval-every", f]);
+        }
+        let o = wheatd(&args);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let by_name: Vec<&str> = names.iter().step_by(every).map(String::as_str).collect();
+        // Listed (and evaluated) in the dataset's order.
+        let want: Vec<&str> =
+            ds.views.iter().map(|v| v.name.as_str()).filter(|n| by_name.contains(n)).collect();
+        let rule = format!("one view in {every} by name, starting with the first");
+        let stdout = String::from_utf8_lossy(&o.stdout);
+        let line = format!("held out ({rule}): {} of 36 views: {}", want.len(), want.join(" "));
+        assert!(stdout.contains(&line), "{stdout}\nwanted: {line}");
+        let m: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
+        assert_eq!(m["eval_split"], rule.as_str());
+        let held: Vec<&str> =
+            m["held_out"].as_array().unwrap().iter().map(|q| q["view"].as_str().unwrap()).collect();
+        assert_eq!(held, want);
+        assert_eq!(m["train_views"], 36 - want.len());
+    }
+    let o = wheatd(&[
+        "train",
+        ds_dir.to_str().unwrap(),
+        "--out",
+        dir.path().join("x").to_str().unwrap(),
+        "--eval-every",
+        "1",
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("--eval-every: expected an interval of at least 2 views, found 1"), "{err}");
 }
 
 #[test]

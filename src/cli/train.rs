@@ -37,23 +37,16 @@ pub struct Args {
     /// RAM budget for decoded training images, MiB (least recently used ones are dropped).
     #[arg(long, default_value_t = 1024)]
     pub image_cache_mb: u64,
+    /// Hold out one view in N (by name, starting with the first) for evaluation, as Brush and
+    /// gsplat do. Default: cameras 11 and 12 of every rig position for rig view names
+    /// (`p<pos>_c<cam>`), else one view in 8.
+    #[arg(long)]
+    pub eval_every: Option<u32>,
 }
 
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
-    let Args { dataset, out, steps, backend, device, max_gaussians, seed, image_cache_mb } = args;
-    train(&dataset, &out, steps, &backend, &device, max_gaussians, seed, image_cache_mb)
-}
-
-fn train(
-    dataset: &std::path::Path,
-    out: &std::path::Path,
-    steps: u64,
-    backend: &str,
-    device: &str,
-    max_gaussians: Option<usize>,
-    seed: u64,
-    image_cache_mb: u64,
-) -> anyhow::Result<ExitCode> {
+    let Args { dataset, out, steps, backend, device, max_gaussians, seed, image_cache_mb, eval_every } = args;
+    let (dataset, out) = (dataset.as_path(), out.as_path());
     use wheat3dgs::splat::train::{self, BackendKind, TrainConfig, TrainProgress};
     let backend: BackendKind = backend.parse().map_err(|e: train::TrainError| usage(e.to_string()))?;
     let device: wheat3dgs::splat::vulkan::DeviceSelector =
@@ -65,8 +58,23 @@ fn train(
         ..TrainConfig::for_steps(steps)
     };
     config.validate().map_err(|e| usage(e.to_string()))?;
+    let mut ds = wheat3dgs::store::dataset::Dataset::open(dataset)
+        .with_context(|| format!("training on {}", dataset.display()))?;
+    if let Some(n) = eval_every {
+        let split =
+            wheat3dgs::geometry::EvalSplit::every(n).map_err(|e| usage(format!("--eval-every: {e}")))?;
+        ds = ds.with_eval_split(split);
+    }
+    let held: Vec<&str> = ds.held_out_views().map(|v| v.name.as_str()).collect();
+    println!(
+        "held out ({}): {} of {} views: {}",
+        ds.eval_split(),
+        held.len(),
+        ds.views.len(),
+        held.join(" ")
+    );
     let mut progress = TrainProgress::new(steps);
-    let result = train::train_on(dataset, out, &config, backend, &device, |s| progress.update(s));
+    let result = train::train_dataset(ds, out, &config, backend, &device, |s| progress.update(s));
     progress.finish();
     let m = result.with_context(|| format!("training on {}", dataset.display()))?;
     let fmt = |v: Option<f32>, d: usize| v.map_or_else(|| "n/a".to_string(), |x| format!("{x:.d$}"));

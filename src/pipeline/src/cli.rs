@@ -36,6 +36,11 @@ pub struct ProcessArgs {
     /// Segment from the simulator's gt/masks (isolates the detector; simulated datasets only).
     #[arg(long)]
     pub gt_masks: bool,
+    /// Hold out one view in N (by name, starting with the first) for evaluation, as Brush and
+    /// gsplat do (`pipeline.eval_every`). Default: cameras 11 and 12 of every rig position for
+    /// rig view names (`p<pos>_c<cam>`), else one view in 8.
+    #[arg(long)]
+    pub eval_every: Option<u32>,
     /// Redo every stage.
     #[arg(long)]
     pub force: bool,
@@ -124,6 +129,12 @@ pub fn options_from_args(a: &ProcessArgs) -> Result<ProcessOptions, PipelineErro
     if a.gt_masks {
         o.segment.masks = wheat3dgs_segment3d::MaskSource::GroundTruth;
     }
+    if let Some(n) = a.eval_every {
+        o.eval_split = Some(
+            wheat3dgs_core::geometry::EvalSplit::every(n)
+                .map_err(|e| opt_err(format!("--eval-every: {e}")))?,
+        );
+    }
     o.force = a.force;
     if let Some(r) = &a.rig_id {
         o.rig_id = r.clone();
@@ -165,6 +176,9 @@ pub fn outcome_lines(o: &ProcessOutcome) -> Vec<String> {
         f(s.quality.ssim, 3),
         o.metrics.total_s
     ));
+    let nvs = &o.metrics.nvs;
+    let held: Vec<&str> = nvs.views.iter().map(|v| v.view.as_str()).collect();
+    v.push(format!("held out ({}): {}", nvs.eval_split, held.join(" ")));
     if let Some(a) = &o.metrics.accuracy {
         v.push(format!(
             "against ground truth: {} heads estimated, {} in gt ({} visible), {} matched within {} cm",

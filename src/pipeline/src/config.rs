@@ -52,6 +52,9 @@ pub struct PipelineConfig {
     /// (plane-sweep stereo on the calibrated views) or `random` (the reference: seeded random
     /// points in the plot bounds).
     pub init_without_points: wheat3dgs_splat::train::init::NoPointsInit,
+    /// Hold out one view in N (by name, starting with the first) for evaluation; 0 (the
+    /// default) = cameras 11 and 12 of every rig position for rig view names, else one in 8.
+    pub eval_every: u32,
 }
 
 impl Default for PipelineConfig {
@@ -69,11 +72,17 @@ impl Default for PipelineConfig {
             head_weight: DEFAULT_HEAD_WEIGHT,
             segment_backend: wheat3dgs_segment3d::SegmentBackend::Cpu,
             init_without_points: wheat3dgs_splat::train::init::NoPointsInit::Stereo,
+            eval_every: 0,
         }
     }
 }
 
 impl PipelineConfig {
+    /// The held-out rule `eval_every` asks for (`None`: the dataset's default).
+    pub fn eval_split(&self) -> Option<wheat3dgs_core::geometry::EvalSplit> {
+        (self.eval_every >= 2).then_some(wheat3dgs_core::geometry::EvalSplit::Every(self.eval_every))
+    }
+
     /// Every problem of the table, key paths relative to it (`steps`, `perceive.yolo.iou`,
     /// `traits.hdbscan_min_cluster_size`); the daemon's config puts them under `pipeline`.
     pub fn validate(&self) -> Vec<ConfigIssue> {
@@ -92,6 +101,12 @@ impl PipelineConfig {
         }
         if self.max_concurrent == 0 {
             v.push(ConfigIssue::new("max_concurrent", "must be >= 1"));
+        }
+        if self.eval_every == 1 {
+            v.push(ConfigIssue::new(
+                "eval_every",
+                "expected 0 (the default rule) or an interval >= 2, found 1",
+            ));
         }
         v.extend(self.traits.validate().into_iter().map(|i| i.under("traits")));
         v.extend(self.perceive.validate().into_iter().map(|i| i.under("perceive")));

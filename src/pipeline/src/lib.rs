@@ -154,6 +154,9 @@ pub struct ProcessOptions {
     /// Keep the dataset's existing masks (`masks/<view>.json` or the release layout's PNGs)
     /// when every training view has some, instead of detecting again.
     pub reuse_masks: bool,
+    /// Which views are held out of training (`None`: the dataset's default rule,
+    /// `EvalSplit::default_for`).
+    pub eval_split: Option<wheat3dgs_core::geometry::EvalSplit>,
     pub train: TrainConfig,
     pub backend: BackendKind,
     pub segment: SegmentParams,
@@ -180,6 +183,7 @@ impl ProcessOptions {
             warnings: Vec::new(),
             perceive: PerceiveConfig::default(),
             reuse_masks: false,
+            eval_split: None,
             train: TrainConfig {
                 seed,
                 head_weight: DEFAULT_HEAD_WEIGHT,
@@ -213,6 +217,7 @@ impl ProcessOptions {
         o.traits = p.traits.clone();
         o.head_cloud = p.head_cloud;
         o.reuse_masks = p.reuse_masks;
+        o.eval_split = p.eval_split();
         Ok(o)
     }
 
@@ -358,17 +363,24 @@ pub fn head_clouds(
     })
 }
 
-/// The cameras of a dataset's training views (the held-out cameras 11 and 12 excluded), as the
+/// The cameras of a dataset's training views (its held-out views excluded), as the
 /// hull head cloud reads them.
 pub fn training_cameras(ds: &Dataset) -> Result<Vec<wheat3dgs_splat::camera::SplatCamera>, PipelineError> {
-    ds.views
-        .iter()
-        .filter(|v| !v.is_held_out())
+    ds.training_views()
         .map(|v| {
             wheat3dgs_splat::camera::SplatCamera::from_view(v)
                 .map_err(|err| PipelineError::Segment(SegmentError::Camera { view: v.name.clone(), err }))
         })
         .collect()
+}
+
+/// The dataset at `root` with the held-out rule of `opts`.
+fn open_dataset(root: &Path, opts: &ProcessOptions) -> Result<Dataset, PipelineError> {
+    let ds = Dataset::open(root).map_err(PipelineError::Dataset)?;
+    Ok(match opts.eval_split {
+        Some(split) => ds.with_eval_split(split),
+        None => ds,
+    })
 }
 
 /// `detect.json`: what the detect stage did, read back by the evaluation.
@@ -407,7 +419,7 @@ impl ProcessOutcome {
 /// Stages whose outputs are intact and inputs unchanged are not redone (module docs).
 pub fn process(dataset: &Path, out: &Path, opts: &ProcessOptions) -> Result<ProcessOutcome, PipelineError> {
     opts.validate()?;
-    let ds = Dataset::open(dataset).map_err(PipelineError::Dataset)?;
+    let ds = open_dataset(dataset, opts)?;
     if ds.views.is_empty() {
         return Err(PipelineError::Dataset(StoreError::invalid(dataset, "the COLMAP model lists no views")));
     }
@@ -570,6 +582,7 @@ impl Run<'_> {
         let mut v = dataset_files.to_vec();
         v.push(self.plot_line().unwrap_or_else(|e| e.to_string()));
         v.push(format!("train {:?}", self.opts.train));
+        v.push(format!("eval split {:?}", self.ds.eval_split()));
         v.push(format!("backend {}", self.opts.backend.name()));
         v
     }
@@ -584,12 +597,12 @@ impl Run<'_> {
     }
 
     fn train_views(&self) -> impl Iterator<Item = &wheat3dgs_core::geometry::View> {
-        self.ds.views.iter().filter(|v| !v.is_held_out())
+        self.ds.training_views()
     }
 
     fn detect(&mut self) -> Result<Vec<(Root, String)>, PipelineError> {
         // The dataset's own masks decide reuse (not an earlier detection of this result).
-        self.ds = Dataset::open(&self.ds.root).map_err(PipelineError::Dataset)?;
+        self.ds = open_dataset(&self.ds.root, self.opts)?;
         let have_all = self.opts.reuse_masks && {
             let mut all = true;
             for v in self.train_views() {

@@ -32,12 +32,15 @@ pub struct ViewScore {
     pub ssim: f64,
 }
 
-/// Novel-view synthesis quality (held-out cameras 11 and 12).
+/// Novel-view synthesis quality on the held-out views.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Nvs {
     pub psnr: Option<f64>,
     pub ssim: Option<f64>,
     pub views: Vec<ViewScore>,
+    /// The rule that held `views` out of training.
+    #[serde(default)]
+    pub eval_split: String,
 }
 
 /// Seconds of one stage.
@@ -109,7 +112,12 @@ pub fn compute(ds: &Dataset, out: &Path, stages: &[StageRun]) -> Result<Pipeline
         .iter()
         .map(|q| ViewScore { view: q.view.clone(), psnr: f64::from(q.psnr), ssim: f64::from(q.ssim) })
         .collect();
-    let nvs = Nvs { psnr: train.psnr.map(f64::from), ssim: train.ssim.map(f64::from), views };
+    let nvs = Nvs {
+        psnr: train.psnr.map(f64::from),
+        ssim: train.ssim.map(f64::from),
+        views,
+        eval_split: train.eval_split.clone(),
+    };
 
     let detect: Option<DetectReport> = match read_json(out.join("detect.json"))? {
         DetectRecord::Detected(r) => Some(r),
@@ -118,7 +126,7 @@ pub fn compute(ds: &Dataset, out: &Path, stages: &[StageRun]) -> Result<Pipeline
     let seg: SegmentationReport = read_json(out.join("segmentation.json"))?;
     let heads = read_heads_csv(out.join("heads.csv"))?;
     let detected_instances = detect.as_ref().map(|d| d.views.iter().map(|v| v.n_instances as u64).sum());
-    let held_out_views = ds.views.iter().filter(|v| v.is_held_out()).count();
+    let held_out_views = ds.held_out_views().count();
     let counts = Counts {
         n_views: ds.views.len(),
         train_views: ds.views.len() - held_out_views,

@@ -427,7 +427,7 @@ pub fn evaluate(
 ) -> Result<EvalReport, SegmentError> {
     let mut pred = Vec::new();
     let mut gts = Vec::new();
-    for v in ds.views.iter().filter(|v| v.is_held_out()) {
+    for v in ds.held_out_views() {
         let Some(gt) = ds.gt_masks(&v.name)? else { continue };
         let cam =
             SplatCamera::from_view(v).map_err(|err| SegmentError::Camera { view: v.name.clone(), err })?;

@@ -299,10 +299,10 @@ pub fn segment_on(
     device: &DeviceSelector,
 ) -> Result<Segmentation, SegmentError> {
     let mut views = Vec::with_capacity(ds.views.len());
-    for v in &ds.views {
+    for (i, v) in ds.views.iter().enumerate() {
         let camera =
             SplatCamera::from_view(v).map_err(|err| SegmentError::Camera { view: v.name.clone(), err })?;
-        let held_out = v.is_held_out();
+        let held_out = ds.is_held_out(i);
         let masks = if held_out {
             None
         } else {

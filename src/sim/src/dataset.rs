@@ -102,7 +102,7 @@ pub fn write_dataset(preset: Preset, seed: u64, out_dir: impl AsRef<Path>) -> Re
         let vis: Vec<f64> = masks.instances.iter().filter_map(|m| m.visibility).collect();
         view_info.push(ViewInfo {
             view: view.name.clone(),
-            held_out: view.is_held_out(),
+            held_out: view.on_held_out_camera(),
             instances: masks.instances.len(),
             mean_visibility: if vis.is_empty() { 0.0 } else { vis.iter().sum::<f64>() / vis.len() as f64 },
         });

@@ -562,7 +562,7 @@ mod tests {
             }
             let visible = out.visibility.iter().filter(|v| v.visible_px > 0).count();
             assert!(visible * 10 >= n * 7, "{}: only {visible} of {n} heads visible", view.name);
-            if view.is_held_out() {
+            if view.on_held_out_camera() {
                 for v in &out.visibility {
                     seen_by_held_out[v.id as usize - 1] |= v.visible_px > 0;
                 }

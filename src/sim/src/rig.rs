@@ -150,7 +150,7 @@ mod tests {
         assert_eq!(v.len(), 36);
         assert_eq!(v[0].name, "p1_c01");
         assert_eq!(v[35].name, "p3_c12");
-        assert_eq!(v.iter().filter(|v| v.is_held_out()).count(), 6);
+        assert_eq!(v.iter().filter(|v| v.on_held_out_camera()).count(), 6);
         assert!(camera_in_rig(0).is_none() && camera_in_rig(13).is_none());
     }
 

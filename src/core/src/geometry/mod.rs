@@ -147,14 +147,82 @@ pub struct View {
 }
 
 impl View {
-    /// Cameras 11 and 12 are held out for novel-view evaluation (reference-notes.md).
-    pub fn is_held_out(&self) -> bool {
+    /// Whether the view's camera is one the rig holds out (cameras 11 and 12,
+    /// reference-notes.md): the [`EvalSplit::RigCameras`] rule. A dataset's own split, which
+    /// may follow another rule, is `Dataset::is_held_out`.
+    pub fn on_held_out_camera(&self) -> bool {
         HELD_OUT_CAMERAS.contains(&self.camera)
     }
 }
 
 /// Camera numbers held out from training for novel-view evaluation.
 pub const HELD_OUT_CAMERAS: [u32; 2] = [11, 12];
+
+/// Which views of a dataset are held out of training for evaluation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EvalSplit {
+    /// Cameras 11 and 12 at every rig position (views named `p<pos>_c<cam>`, the paper's split).
+    RigCameras,
+    /// Every `n`-th view (n >= 2) of the views sorted by name, the first included: Brush's and
+    /// gsplat's `eval-every` / `test_every`, Mip-NeRF 360's `llffhold`.
+    Every(u32),
+}
+
+/// The split of a dataset whose views are not all rig views (Mip-NeRF 360's `llffhold`).
+pub const DEFAULT_EVAL_EVERY: u32 = 8;
+
+impl EvalSplit {
+    /// The rule for views named `names`: [`RigCameras`](Self::RigCameras) when every name is a
+    /// rig view name, else every [`DEFAULT_EVAL_EVERY`]-th.
+    pub fn default_for<'a>(names: impl IntoIterator<Item = &'a str>) -> EvalSplit {
+        let mut any = false;
+        for n in names {
+            any = true;
+            if parse_view_name(n).is_none() {
+                return EvalSplit::Every(DEFAULT_EVAL_EVERY);
+            }
+        }
+        if any {
+            EvalSplit::RigCameras
+        } else {
+            EvalSplit::Every(DEFAULT_EVAL_EVERY)
+        }
+    }
+
+    /// `Every(n)` with n checked (at least 2: 1 would leave nothing to train on).
+    pub fn every(n: u32) -> Result<EvalSplit, String> {
+        if n < 2 {
+            return Err(format!("expected an interval of at least 2 views, found {n}"));
+        }
+        Ok(EvalSplit::Every(n))
+    }
+
+    /// For each of `views` (in their order), whether it is held out.
+    pub fn held_out(&self, views: &[View]) -> Vec<bool> {
+        match *self {
+            EvalSplit::RigCameras => views.iter().map(View::on_held_out_camera).collect(),
+            EvalSplit::Every(n) => {
+                let mut order: Vec<usize> = (0..views.len()).collect();
+                order.sort_by(|&a, &b| views[a].name.cmp(&views[b].name));
+                let mut out = vec![false; views.len()];
+                for (rank, &i) in order.iter().enumerate() {
+                    out[i] = rank % n.max(1) as usize == 0;
+                }
+                out
+            }
+        }
+    }
+}
+
+impl std::fmt::Display for EvalSplit {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            EvalSplit::RigCameras => write!(f, "rig cameras 11 and 12 at every position"),
+            EvalSplit::Every(n) => write!(f, "one view in {n} by name, starting with the first"),
+        }
+    }
+}
 
 /// World-to-rig pose of the rig head at `position` (the rig convention of DESIGN.md §3: rig axes
 /// parallel to the plot frame, origin at the head). A view's world-to-camera pose is its
@@ -207,6 +275,10 @@ mod tests {
         assert_eq!(view_name(2, 7), "p2_c07");
         assert_eq!(parse_view_name("p2_c07"), Some((2, 7)));
         assert_eq!(parse_view_name("img_0001"), None);
+        // The split: rig names use the rig's cameras, anything else every 8th view by name.
+        assert_eq!(EvalSplit::default_for(["p1_c01", "p2_c12"]), EvalSplit::RigCameras);
+        assert_eq!(EvalSplit::default_for(["p1_c01", "IMG_1"]), EvalSplit::Every(8));
+        assert!(EvalSplit::every(1).is_err());
     }
 
     #[test]

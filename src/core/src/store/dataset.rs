@@ -46,7 +46,7 @@ use crate::geometry::colmap::{read_model, ColmapModel, Point3D};
 /// Where the detector's recall-oriented instances go ([`Dataset::weight_masks`]).
 pub const WEIGHT_MASKS_DIR: &str = "masks/weight";
 use crate::geometry::nerfstudio::write_transforms;
-use crate::geometry::View;
+use crate::geometry::{EvalSplit, View};
 
 /// Checks that `name` can be a file stem inside a dataset folder.
 fn check_view_name(root: &Path, name: &str) -> Result<()> {
@@ -198,6 +198,9 @@ pub struct Dataset {
     /// [`weight_masks`](Self::weight_masks): the dataset itself, or a result folder that
     /// holds detections made for it ([`with_masks_at`](Self::with_masks_at)).
     masks_root: PathBuf,
+    /// The rule that holds views out of training, and its outcome per view (in `views` order).
+    split: EvalSplit,
+    held_out: Vec<bool>,
 }
 
 impl Dataset {
@@ -233,6 +236,8 @@ impl Dataset {
         let plot = if plot_path.exists() { Some(PlotInfo::read(&plot_path)?) } else { None };
         let release_masks = index_release_masks(&root.join("masks"), &model.views, &model.image_names)?;
         let masks_root = root.clone();
+        let split = EvalSplit::default_for(model.views.iter().map(|v| v.name.as_str()));
+        let held_out = split.held_out(&model.views);
         Ok(Dataset {
             root,
             views: model.views,
@@ -241,6 +246,8 @@ impl Dataset {
             image_names,
             release_masks,
             masks_root,
+            split,
+            held_out,
         })
     }
 
@@ -260,6 +267,34 @@ impl Dataset {
     /// [`with_masks_at`](Self::with_masks_at) says otherwise).
     pub fn masks_root(&self) -> &Path {
         &self.masks_root
+    }
+
+    /// The same dataset with views held out of training by `split` instead of the default
+    /// ([`EvalSplit::default_for`] its view names).
+    pub fn with_eval_split(mut self, split: EvalSplit) -> Dataset {
+        self.held_out = split.held_out(&self.views);
+        self.split = split;
+        self
+    }
+
+    /// The rule that holds views out of training.
+    pub fn eval_split(&self) -> EvalSplit {
+        self.split
+    }
+
+    /// Whether view `index` (of [`views`](Self::views)) is held out of training.
+    pub fn is_held_out(&self, index: usize) -> bool {
+        self.held_out.get(index).copied().unwrap_or(false)
+    }
+
+    /// The held-out views, in the dataset's order.
+    pub fn held_out_views(&self) -> impl Iterator<Item = &View> {
+        self.views.iter().zip(&self.held_out).filter(|(_, &h)| h).map(|(v, _)| v)
+    }
+
+    /// The training views, in the dataset's order.
+    pub fn training_views(&self) -> impl Iterator<Item = &View> {
+        self.views.iter().zip(&self.held_out).filter(|(_, &h)| !h).map(|(v, _)| v)
     }
 
     /// The view called `name`.

@@ -246,7 +246,7 @@ pub fn write_result_report(ds: &Dataset, out: &Path) -> Result<Vec<String>, Repo
 
     // Held-out views.
     let mut held = String::new();
-    for v in ds.views.iter().filter(|v| v.is_held_out()) {
+    for v in ds.held_out_views() {
         let render_path = out.join("train/renders").join(format!("{}.png", v.name));
         let masks_path = out.join("instance_masks").join(format!("{}.json", v.name));
         if !render_path.is_file() || !masks_path.is_file() {

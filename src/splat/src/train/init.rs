@@ -128,7 +128,7 @@ fn stereo_points(
     let (NoPointsInit::Stereo, Some(plot)) = (cfg.no_points_init, ds.plot.as_ref()) else {
         return Ok(None);
     };
-    let train: Vec<usize> = (0..ds.views.len()).filter(|&i| !ds.views[i].is_held_out()).collect();
+    let train: Vec<usize> = (0..ds.views.len()).filter(|&i| !ds.is_held_out(i)).collect();
     if train.len() < 2 {
         return Ok(None);
     }

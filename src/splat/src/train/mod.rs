@@ -217,7 +217,7 @@ impl<B: Backend> Trainer<B> {
             })
             .collect::<Result<Vec<_>, _>>()?;
         let (held_out, train_views): (Vec<usize>, Vec<usize>) =
-            (0..dataset.views.len()).partition(|&i| dataset.views[i].is_held_out());
+            (0..dataset.views.len()).partition(|&i| dataset.is_held_out(i));
         if train_views.is_empty() {
             return Err(TrainError::NoTrainingViews {
                 root: dataset.root.clone(),
@@ -571,6 +571,9 @@ pub struct TrainMetrics {
     pub psnr: Option<f32>,
     pub ssim: Option<f32>,
     pub held_out: Vec<ViewQuality>,
+    /// The rule that chose the held-out views (`EvalSplit`'s text).
+    #[serde(default)]
+    pub eval_split: String,
     pub train_views: usize,
     pub gaussians: usize,
     pub initial_gaussians: usize,
@@ -743,6 +746,7 @@ pub fn train_and_write<B: Backend>(
         psnr: mean(|q| q.psnr),
         ssim: mean(|q| q.ssim),
         held_out: evals.iter().map(|(q, _)| q.clone()).collect(),
+        eval_split: trainer.dataset().eval_split().to_string(),
         train_views: trainer.train_views().len(),
         gaussians: n,
         initial_gaussians: initial,

@@ -240,7 +240,7 @@ fn without_points_the_model_starts_random_inside_the_plot() {
 fn all_views_held_out_is_an_error() {
     let dir = tempfile::tempdir().unwrap();
     let w = DatasetWriter::create(dir.path()).unwrap();
-    let vs: Vec<View> = views().into_iter().filter(|v| v.is_held_out()).collect();
+    let vs: Vec<View> = views().into_iter().filter(|v| v.on_held_out_camera()).collect();
     for v in &vs {
         w.write_image(&v.name, &image::RgbImage::new(W, H)).unwrap();
     }
