@@ -68,6 +68,12 @@ fn main() -> anyhow::Result<()> {
 
     put("transforms_json", "tiny.json", &std::fs::read(ds.join("transforms.json"))?)?;
     put("masks_json", "p1_c01.json", &std::fs::read(ds.join("gt/masks/p1_c01.json"))?)?;
+    let two: Vec<_> = ["p1_c01", "p2_c05"]
+        .iter()
+        .map(|v| wheat3dgs::store::masks::ViewMasks::read(ds.join(format!("gt/masks/{v}.json"))))
+        .collect::<Result<_, _>>()?;
+    let coco = wheat3dgs::store::coco::CocoFile::from_views(&two, |v| format!("{v}.png"));
+    put("coco_json", "two_views.json", &serde_json::to_vec(&coco)?)?;
     put("plot_json", "tiny.json", &std::fs::read(ds.join("plot.json"))?)?;
     put("heads_csv", "tiny.csv", &std::fs::read(ds.join("gt/heads.csv"))?)?;
     for f in ["demo.toml", "fip.toml", "webcam.toml"] {

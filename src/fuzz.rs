@@ -32,6 +32,7 @@ pub const TARGETS: &[Target] = &[
     Target { name: "colmap_binary", run: colmap_binary },
     Target { name: "transforms_json", run: transforms_json },
     Target { name: "masks_json", run: masks_json },
+    Target { name: "coco_json", run: coco_json },
     Target { name: "plot_json", run: plot_json },
     Target { name: "heads_csv", run: heads_csv },
     Target { name: "config_toml", run: config_toml },
@@ -153,6 +154,17 @@ fn masks_json(h: &Harness, data: &[u8]) -> Result<(), String> {
     let m = store::masks::ViewMasks::read(&p).map_err(msg)?;
     for i in &m.instances {
         i.segmentation.decode().map_err(msg)?;
+    }
+    Ok(())
+}
+
+fn coco_json(h: &Harness, data: &[u8]) -> Result<(), String> {
+    let p = h.file("masks.coco.json", data)?;
+    let views = store::coco::CocoFile::read(&p).map_err(msg)?.to_views(&p).map_err(msg)?;
+    for v in &views {
+        for i in &v.instances {
+            i.segmentation.decode().map_err(msg)?;
+        }
     }
     Ok(())
 }

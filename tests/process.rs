@@ -55,7 +55,16 @@ fn process_on_tiny_writes_every_contract_file() {
     let (out, o) = first_run();
     assert!(o.stages.iter().all(|s| s.status == StageStatus::Ran), "{:?}", statuses(o));
     assert_eq!(o.stages.len(), Stage::ALL.len());
-    for f in ["gaussians.ply", "heads.csv", "rows.csv", "summary.json", "metrics.json", "report.html"] {
+    for f in [
+        "gaussians.ply",
+        "heads.csv",
+        "rows.csv",
+        "summary.json",
+        "metrics.json",
+        "report.html",
+        "masks.coco.json",
+        "instance_masks.coco.json",
+    ] {
         assert!(out.join(f).is_file(), "{f} missing");
     }
     // heads/<id>.ply: one per head of heads.csv.

@@ -4,6 +4,8 @@
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
+use anyhow::Context;
+
 use super::usage;
 
 #[derive(clap::Args)]
@@ -43,6 +45,11 @@ pub struct Args {
     /// Print the report as JSON.
     #[arg(long)]
     pub json: bool,
+    /// Do not detect: write `masks/<view>.json` from this COCO file (CVAT's or Label Studio's
+    /// export with RLE masks, or a `masks.coco.json` of ours); images are matched to views by
+    /// file name.
+    #[arg(long, conflicts_with_all = ["detector", "model", "segmenter", "encoder", "decoder", "config", "tta"])]
+    pub import_coco: Option<PathBuf>,
 }
 
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
@@ -59,7 +66,18 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         tta,
         no_overlay,
         json,
+        import_coco,
     } = args;
+    if let Some(coco) = import_coco {
+        let (views, instances) = wheat3dgs::perceive::import_coco(&dataset, &coco)
+            .with_context(|| format!("importing {} into {}", coco.display(), dataset.display()))?;
+        println!(
+            "{}: {views} views, {instances} instances imported from {}",
+            dataset.display(),
+            coco.display()
+        );
+        return Ok(ExitCode::SUCCESS);
+    }
     detect(&dataset, detector, model, segmenter, encoder, decoder, config, ort_lib, ep, tta, no_overlay, json)
 }
 

@@ -65,6 +65,7 @@ use std::time::Instant;
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
+use wheat3dgs_core::store::coco::CocoFile;
 use wheat3dgs_core::store::dataset::{Dataset, DatasetWriter};
 use wheat3dgs_core::store::masks::{Instance, Rle, ViewMasks};
 use wheat3dgs_core::store::StoreError;
@@ -439,10 +440,56 @@ pub struct DetectReport {
     pub total_s: f64,
 }
 
+/// Name of the COCO file of a detection (`<root>/masks.coco.json`, beside `masks/`).
+pub const COCO_FILE: &str = "masks.coco.json";
+
+/// The `file_name` of `view` in a COCO file: the dataset's image file name.
+pub fn image_file_name(ds: &Dataset, view: &str) -> String {
+    ds.image_path(view)
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| format!("{view}.png"))
+}
+
+/// Writes `masks/<view>.json` of the dataset at `root` from a COCO file (an annotation tool's
+/// export, or our own `masks.coco.json`) instead of detecting: every image of the file must be
+/// a view of the dataset (by `file_name` stem) of the view's size. Views the file does not list
+/// keep their masks; an imported view's `masks/weight/` is removed (it belonged to a detector).
+/// Returns (views, instances) imported.
+pub fn import_coco(root: &Path, coco: &Path) -> Result<(usize, usize), PerceiveError> {
+    let ds = Dataset::open(root)?;
+    let views = CocoFile::read(coco)?.to_views(coco)?;
+    for vm in &views {
+        let v = ds.view(&vm.view).ok_or_else(|| {
+            StoreError::invalid(
+                coco,
+                format!("image {:?} is not a view of the dataset {}", vm.view, root.display()),
+            )
+        })?;
+        if (vm.width, vm.height) != (v.intrinsics.width, v.intrinsics.height) {
+            return Err(StoreError::invalid(
+                coco,
+                format!(
+                    "image {:?} is {}x{}, the dataset's view is {}x{}",
+                    vm.view, vm.width, vm.height, v.intrinsics.width, v.intrinsics.height
+                ),
+            )
+            .into());
+        }
+    }
+    let writer = DatasetWriter::create(root)?;
+    for vm in &views {
+        writer.write_masks(vm)?;
+        writer.remove_weight_masks(&vm.view)?;
+    }
+    Ok((views.len(), views.iter().map(|v| v.instances.len()).sum()))
+}
+
 /// Runs detection and segmentation on every view of the dataset at `root`: writes
 /// `masks/<view>.json` (replacing earlier ones), the detector's recall-oriented set as
 /// `masks/weight/<view>.json` when it has one (removing an earlier one when not) and, with
-/// `cfg.overlay`, `masks/overlay/<view>.png`.
+/// `cfg.overlay`, `masks/overlay/<view>.png`, and all the masks as one COCO file,
+/// `masks.coco.json` ([`COCO_FILE`]).
 /// Views are processed in the dataset's order, one after another (the ONNX sessions and the
 /// classical detector are parallel inside), so the output is deterministic.
 pub fn detect_dataset(root: &Path, cfg: &PerceiveConfig) -> Result<DetectReport, PerceiveError> {
@@ -463,6 +510,7 @@ pub fn detect_dataset_into(
     let writer =
         if masks_root == root { DatasetWriter::create(root)? } else { DatasetWriter::masks_at(masks_root) };
     let mut views = Vec::with_capacity(ds.views.len());
+    let mut all = Vec::with_capacity(ds.views.len());
     let mut total: Option<MatchStats> = None;
     for v in &ds.views {
         let img = ds.load_image(&v.name)?;
@@ -486,7 +534,11 @@ pub fn detect_dataset_into(
         }
         tracing::info!(view = %v.name, instances = vm.instances.len(), "detected");
         views.push(ViewReport { view: v.name.clone(), n_instances: vm.instances.len(), timings, score });
+        all.push(vm);
     }
+    // The same masks as one COCO file, for pycocotools, CVAT and Label Studio.
+    let coco = CocoFile::from_views(&all, |view| image_file_name(&ds, view));
+    coco.write(masks_root.join(COCO_FILE))?;
     Ok(DetectReport {
         detector: detector.name().to_string(),
         segmenter: segmenter.name().to_string(),

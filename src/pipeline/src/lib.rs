@@ -44,8 +44,10 @@ use time::OffsetDateTime;
 
 use crate::summary::{PlotSummary, Quality, SummaryError, SummaryInput};
 use wheat3dgs_core::store::atomic::{read_json, write_json};
+use wheat3dgs_core::store::coco::CocoFile;
 use wheat3dgs_core::store::dataset::Dataset;
 use wheat3dgs_core::store::heads::{read_heads_csv, write_heads_csv, HeadRecord};
+use wheat3dgs_core::store::masks::ViewMasks;
 use wheat3dgs_core::store::StoreError;
 use wheat3dgs_perceive::{detect_dataset_into, PerceiveConfig, PerceiveError};
 use wheat3dgs_phenotype::{batch, rows as prow, HeadCloud, PhenotypeError, TraitParams};
@@ -374,6 +376,9 @@ pub fn training_cameras(ds: &Dataset) -> Result<Vec<wheat3dgs_splat::camera::Spl
         .collect()
 }
 
+/// The held-out instance masks of a result as one COCO file.
+pub const INSTANCE_MASKS_COCO: &str = "instance_masks.coco.json";
+
 /// The dataset at `root` with the held-out rule of `opts`.
 fn open_dataset(root: &Path, opts: &ProcessOptions) -> Result<Dataset, PipelineError> {
     let ds = Dataset::open(root).map_err(PipelineError::Dataset)?;
@@ -621,6 +626,9 @@ impl Run<'_> {
             write_json(self.out.join("detect.json"), &DetectRecord::Detected(report))?;
         }
         outs.push((Root::Result, "detect.json".to_string()));
+        if !have_all {
+            outs.push((Root::Result, wheat3dgs_perceive::COCO_FILE.to_string()));
+        }
         self.use_detected_masks()?;
         let (root, base) = if have_all { (Root::Dataset, &self.ds.root) } else { (Root::Result, &self.out) };
         for rel in manifest::files_in(base, "masks", "json")? {
@@ -683,10 +691,20 @@ impl Run<'_> {
         }
         seg.write_outputs(&self.out, &ply.gaussians)?;
         tracing::info!(heads = seg.heads.len(), "segmented");
+        // The held-out instance masks as one COCO file too.
+        let mut held = Vec::new();
+        for rel in manifest::files_in(&self.out, "instance_masks", "json")? {
+            held.push(ViewMasks::read(self.out.join(&rel)).map_err(PipelineError::Dataset)?);
+        }
+        let ds = &self.ds;
+        CocoFile::from_views(&held, |v| wheat3dgs_perceive::image_file_name(ds, v))
+            .write(self.out.join(INSTANCE_MASKS_COCO))
+            .map_err(PipelineError::Dataset)?;
         let mut outs = vec![
             (Root::Result, "gaussians.ply".to_string()),
             (Root::Result, "segmentation.csv".to_string()),
             (Root::Result, "segmentation.json".to_string()),
+            (Root::Result, INSTANCE_MASKS_COCO.to_string()),
         ];
         for rel in manifest::files_in(&self.out, "heads", "ply")? {
             outs.push((Root::Result, rel));
