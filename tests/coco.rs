@@ -1,7 +1,8 @@
 //! COCO export and import (issue 18 item 6): `wheatd detect` writes `masks.coco.json` that the
 //! real `pycocotools` (pip, installed by .ci/test) loads with every mask decoding to the pixels of
 //! our `masks/<view>.json`; `wheatd detect --import-coco` reads such a file back into
-//! `masks/<view>.json`; a file an importer cannot use is a one-line error that writes nothing.
+//! `masks/<view>.json`; a file an importer cannot use is a one-line error that writes nothing;
+//! `wheatd detect --out DIR` writes all of it under DIR.
 
 use std::path::Path;
 use std::process::Command;
@@ -74,6 +75,39 @@ print(json.dumps(out))
             assert_eq!((x.segmentation.clone(), x.area, x.bbox), (y.segmentation.clone(), y.area, y.bbox));
             assert!((x.score - y.score).abs() < 1e-12);
         }
+    }
+}
+
+/// DESIGN §4 round 2: `wheatd detect DATASET --out DIR` writes the masks, overlays and COCO
+/// file under DIR and leaves the dataset as it was.
+#[test]
+fn detect_with_out_writes_under_it_and_leaves_the_dataset_alone() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("tiny");
+    wheat3dgs::sim::write_dataset(Preset::Tiny, 3, &ds).unwrap();
+    let files = |p: &Path| -> Vec<String> {
+        let mut v = Vec::new();
+        let mut stack = vec![p.to_path_buf()];
+        while let Some(d) = stack.pop() {
+            for e in std::fs::read_dir(&d).unwrap() {
+                let e = e.unwrap().path();
+                if e.is_dir() {
+                    stack.push(e);
+                } else {
+                    v.push(e.strip_prefix(p).unwrap().display().to_string());
+                }
+            }
+        }
+        v.sort();
+        v
+    };
+    let before = files(&ds);
+    let out = dir.path().join("detections");
+    let o = wheatd(&["detect", ds.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(files(&ds), before, "nothing written into the dataset");
+    for f in ["masks.coco.json", "masks/p1_c01.json", "masks/overlay/p1_c01.png", "masks/p3_c12.json"] {
+        assert!(out.join(f).is_file(), "{f}");
     }
 }
 

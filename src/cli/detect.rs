@@ -45,10 +45,14 @@ pub struct Args {
     /// Print the report as JSON.
     #[arg(long)]
     pub json: bool,
+    /// Write `masks/`, overlays and `masks.coco.json` under this folder instead of the dataset
+    /// (which is then only read).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
     /// Do not detect: write `masks/<view>.json` from this COCO file (CVAT's or Label Studio's
     /// export with RLE masks, or a `masks.coco.json` of ours); images are matched to views by
     /// file name.
-    #[arg(long, conflicts_with_all = ["detector", "model", "segmenter", "encoder", "decoder", "config", "tta"])]
+    #[arg(long, conflicts_with_all = ["detector", "model", "segmenter", "encoder", "decoder", "config", "tta", "out"])]
     pub import_coco: Option<PathBuf>,
 }
 
@@ -66,6 +70,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         tta,
         no_overlay,
         json,
+        out,
         import_coco,
     } = args;
     if let Some(coco) = import_coco {
@@ -78,11 +83,16 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         );
         return Ok(ExitCode::SUCCESS);
     }
-    detect(&dataset, detector, model, segmenter, encoder, decoder, config, ort_lib, ep, tta, no_overlay, json)
+    let out = out.unwrap_or_else(|| dataset.clone());
+    detect(
+        &dataset, &out, detector, model, segmenter, encoder, decoder, config, ort_lib, ep, tta, no_overlay,
+        json,
+    )
 }
 
 fn detect(
     dataset: &Path,
+    out: &Path,
     detector: Option<String>,
     model: Option<PathBuf>,
     segmenter: Option<String>,
@@ -95,7 +105,7 @@ fn detect(
     no_overlay: bool,
     json: bool,
 ) -> anyhow::Result<ExitCode> {
-    use wheat3dgs::perceive::{detect_dataset, PerceiveConfig, PerceiveError};
+    use wheat3dgs::perceive::{detect_dataset_into, PerceiveConfig, PerceiveError};
     let mut cfg = match &config {
         Some(p) => PerceiveConfig::load(p).map_err(|e| usage(e.to_string()))?,
         None => PerceiveConfig::default(),
@@ -116,7 +126,7 @@ fn detect(
     }
     cfg.yolo.tta |= tta;
     cfg.overlay &= !no_overlay;
-    let report = match detect_dataset(dataset, &cfg) {
+    let report = match detect_dataset_into(dataset, out, &cfg) {
         Ok(r) => r,
         Err(e @ PerceiveError::Config(_)) => return Err(usage(e.to_string())),
         Err(e) => {
