@@ -437,6 +437,85 @@ fn eval_split_of_a_foreign_colmap_folder_is_every_nth_by_name_and_reported() {
     assert!(err.contains("--eval-every: expected an interval of at least 2 views, found 1"), "{err}");
 }
 
+/// Guards issue 18 (1): a nerfstudio folder that no one here wrote by hand — `transforms.json`
+/// (training frames, `ply_file_path`), `transforms_val.json` (held-out frames), `images/` and no
+/// `sparse/0` — trains: the val frames are the held-out views, and the model starts from the
+/// PLY's points (in nerfstudio's world: an `applied_transform` moves them, and is undone).
+#[test]
+fn nerfstudio_folder_trains_with_its_val_frames_held_out_and_its_ply_points() {
+    use wheat3dgs::geometry::nerfstudio::Transforms;
+    let dir = tempfile::tempdir().unwrap();
+    let ns = dir.path().join("ns");
+    let ds = Dataset::open(tiny()).unwrap();
+    std::fs::create_dir_all(ns.join("images")).unwrap();
+    for v in &ds.views {
+        std::fs::copy(ds.image_path(&v.name), ns.join(format!("images/{}.png", v.name))).unwrap();
+    }
+    let train: Vec<_> = ds.training_views().cloned().collect();
+    let val: Vec<_> = ds.held_out_views().cloned().collect();
+    // nerfstudio's own convention: world_ns = A * world, poses and points both in world_ns.
+    let a = [[0.0, -1.0, 0.0, 0.5], [1.0, 0.0, 0.0, -0.25], [0.0, 0.0, 1.0, 2.0]];
+    let move_ns = |t: &mut Transforms| {
+        for f in &mut t.frames {
+            let m = f.transform_matrix;
+            let mut out = [[0.0; 4]; 4];
+            for i in 0..3 {
+                for j in 0..4 {
+                    out[i][j] =
+                        (0..3).map(|k| a[i][k] * m[k][j]).sum::<f64>() + if j == 3 { a[i][3] } else { 0.0 };
+                }
+            }
+            out[3] = m[3];
+            f.transform_matrix = out;
+        }
+        t.applied_transform = Some(a);
+    };
+    let mut t = Transforms::from_views(&train);
+    move_ns(&mut t);
+    t.ply_file_path = Some("sparse_pc.ply".into());
+    std::fs::write(ns.join("transforms.json"), serde_json::to_vec_pretty(&t).unwrap()).unwrap();
+    let mut tv = Transforms::from_views(&val);
+    move_ns(&mut tv);
+    std::fs::write(ns.join("transforms_val.json"), serde_json::to_vec_pretty(&tv).unwrap()).unwrap();
+    let mut ply = format!("ply\nformat ascii 1.0\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nend_header\n", ds.points3d.len());
+    for p in &ds.points3d {
+        let q: Vec<f64> = (0..3).map(|i| (0..3).map(|k| a[i][k] * p.xyz[k]).sum::<f64>() + a[i][3]).collect();
+        ply.push_str(&format!("{} {} {}\n", q[0], q[1], q[2]));
+    }
+    std::fs::write(ns.join("sparse_pc.ply"), ply).unwrap();
+
+    // Read back: the same cameras and points as the COLMAP dataset.
+    let back = Dataset::open(&ns).unwrap();
+    assert_eq!(back.views.len(), 36);
+    assert_eq!(back.eval_split().to_string(), "the frames of transforms_val.json");
+    let held: Vec<&str> = back.held_out_views().map(|v| v.name.as_str()).collect();
+    let want: Vec<&str> = val.iter().map(|v| v.name.as_str()).collect();
+    assert_eq!(held, want);
+    assert_eq!(back.points3d.len(), ds.points3d.len());
+    for (p, q) in back.points3d.iter().zip(&ds.points3d) {
+        let d = (0..3).map(|i| (p.xyz[i] - q.xyz[i]).abs()).fold(0.0, f64::max);
+        assert!(d < 1e-5, "point {:?} vs {:?}", p.xyz, q.xyz);
+    }
+    for v in &back.views {
+        let w = ds.view(&v.name).unwrap();
+        let c = v.pose.translation - w.pose.translation;
+        assert!(c.norm() < 1e-9, "{}: pose differs by {c}", v.name);
+    }
+
+    let out = dir.path().join("r");
+    let o = wheatd(&["train", ns.to_str().unwrap(), "--out", out.to_str().unwrap(), "--steps", "20"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(stdout.contains("held out (the frames of transforms_val.json): 6 of 36 views"), "{stdout}");
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(m["init"], "points3d");
+    assert_eq!(m["initial_gaussians"], ds.points3d.len());
+    let held: Vec<&str> =
+        m["held_out"].as_array().unwrap().iter().map(|q| q["view"].as_str().unwrap()).collect();
+    assert_eq!(held, want);
+}
+
 #[test]
 fn cli_errors_are_one_line_with_usage_errors_exiting_2() {
     let dir = tempfile::tempdir().unwrap();

@@ -556,14 +556,7 @@ impl Run<'_> {
             let rel = p.strip_prefix(&self.ds.root).unwrap_or(&p).to_string_lossy().replace('\\', "/");
             rels.push(rel);
         }
-        for f in ["cameras", "images", "points3D"] {
-            for ext in ["txt", "bin"] {
-                let rel = format!("sparse/0/{f}.{ext}");
-                if self.ds.root.join(&rel).is_file() {
-                    rels.push(rel);
-                }
-            }
-        }
+        rels.extend(self.ds.model_files().iter().cloned());
         Ok(lines(&self.digests(Root::Dataset, &rels).map_err(PipelineError::Dataset)?))
     }
 

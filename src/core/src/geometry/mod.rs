@@ -167,6 +167,8 @@ pub enum EvalSplit {
     /// Every `n`-th view (n >= 2) of the views sorted by name, the first included: Brush's and
     /// gsplat's `eval-every` / `test_every`, Mip-NeRF 360's `llffhold`.
     Every(u32),
+    /// The frames of a nerfstudio folder's `transforms_val.json` (the dataset knows which).
+    ValFile,
 }
 
 /// The split of a dataset whose views are not all rig views (Mip-NeRF 360's `llffhold`).
@@ -202,6 +204,8 @@ impl EvalSplit {
     pub fn held_out(&self, views: &[View]) -> Vec<bool> {
         match *self {
             EvalSplit::RigCameras => views.iter().map(View::on_held_out_camera).collect(),
+            // Only a dataset read with its val file knows them (`Dataset::with_eval_split`).
+            EvalSplit::ValFile => vec![false; views.len()],
             EvalSplit::Every(n) => {
                 let mut order: Vec<usize> = (0..views.len()).collect();
                 order.sort_by(|&a, &b| views[a].name.cmp(&views[b].name));
@@ -220,6 +224,7 @@ impl std::fmt::Display for EvalSplit {
         match self {
             EvalSplit::RigCameras => write!(f, "rig cameras 11 and 12 at every position"),
             EvalSplit::Every(n) => write!(f, "one view in {n} by name, starting with the first"),
+            EvalSplit::ValFile => write!(f, "the frames of transforms_val.json"),
         }
     }
 }

@@ -91,6 +91,9 @@ pub struct Transforms {
     /// `world_ns = A * world` (3x4), applied by whoever wrote the file; identity when we write.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub applied_transform: Option<[[f64; 4]; 3]>,
+    /// Initial points (a PLY in the file's world frame), relative to the transforms file.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ply_file_path: Option<String>,
 }
 
 fn default_camera_model() -> String {
@@ -199,7 +202,19 @@ impl Transforms {
             p2: None,
             frames,
             applied_transform: Some([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]]),
+            ply_file_path: None,
         }
+    }
+
+    /// A point of the file's world (`world_ns`, where its PLY lives) in ours: `applied_transform`
+    /// undone. `path` is only used in errors.
+    pub fn point_to_world(&self, p: [f64; 3], path: &Path) -> Result<[f64; 3]> {
+        let Some(a) = &self.applied_transform else { return Ok(p) };
+        let ra = Matrix3::from_fn(|i, j| a[i][j]);
+        check_rotation(&ra, "applied_transform").map_err(|m| StoreError::invalid(path, m))?;
+        let ta = Vector3::new(a[0][3], a[1][3], a[2][3]);
+        let w = ra.transpose() * (Vector3::from(p) - ta);
+        Ok([w.x, w.y, w.z])
     }
 
     /// The frames as views (plot frame, OpenCV axes); `path` is only used in errors.

@@ -190,7 +190,8 @@ pub struct Dataset {
     pub views: Vec<View>,
     pub points3d: Vec<Point3D>,
     pub plot: Option<PlotInfo>,
-    /// View name → image path relative to `images/` (the model's NAME).
+    /// View name → image path relative to the root (`images/<NAME>` of a COLMAP model, a
+    /// nerfstudio frame's `file_path`).
     image_names: BTreeMap<String, String>,
     /// View name → release-layout mask PNGs `(NNN, path)`, sorted by NNN.
     release_masks: BTreeMap<String, Vec<(u32, PathBuf)>>,
@@ -201,6 +202,10 @@ pub struct Dataset {
     /// The rule that holds views out of training, and its outcome per view (in `views` order).
     split: EvalSplit,
     held_out: Vec<bool>,
+    /// A nerfstudio folder's `transforms_val.json` frames (per view), when it has one.
+    val_file: Option<Vec<bool>>,
+    /// The files the cameras and points were read from, relative to the root.
+    model_files: Vec<String>,
 }
 
 impl Dataset {
@@ -214,9 +219,12 @@ impl Dataset {
         }
         let sparse = root.join("sparse/0");
         if !sparse.is_dir() {
+            if root.join("transforms.json").is_file() {
+                return Dataset::open_nerfstudio(root);
+            }
             return Err(StoreError::invalid(
                 &sparse,
-                "missing: a dataset needs a COLMAP model in sparse/0 (cameras, images, points3D as .txt or .bin)",
+                "missing: a dataset needs a COLMAP model in sparse/0 (cameras, images, points3D as .txt or .bin) or a nerfstudio transforms.json",
             ));
         }
         let model = read_model(&sparse)?;
@@ -230,7 +238,7 @@ impl Dataset {
                     format!("missing: image of view {} listed in {} is not there", v.name, sparse.display()),
                 ));
             }
-            image_names.insert(v.name.clone(), name.clone());
+            image_names.insert(v.name.clone(), format!("images/{name}"));
         }
         let plot_path = root.join("plot.json");
         let plot = if plot_path.exists() { Some(PlotInfo::read(&plot_path)?) } else { None };
@@ -238,6 +246,16 @@ impl Dataset {
         let masks_root = root.clone();
         let split = EvalSplit::default_for(model.views.iter().map(|v| v.name.as_str()));
         let held_out = split.held_out(&model.views);
+        let val_file = None;
+        let mut model_files = Vec::new();
+        for f in ["cameras", "images", "points3D"] {
+            for ext in ["txt", "bin"] {
+                let rel = format!("sparse/0/{f}.{ext}");
+                if root.join(&rel).is_file() {
+                    model_files.push(rel);
+                }
+            }
+        }
         Ok(Dataset {
             root,
             views: model.views,
@@ -248,6 +266,8 @@ impl Dataset {
             masks_root,
             split,
             held_out,
+            val_file,
+            model_files,
         })
     }
 
@@ -272,9 +292,93 @@ impl Dataset {
     /// The same dataset with views held out of training by `split` instead of the default
     /// ([`EvalSplit::default_for`] its view names).
     pub fn with_eval_split(mut self, split: EvalSplit) -> Dataset {
-        self.held_out = split.held_out(&self.views);
+        self.held_out = match (split, &self.val_file) {
+            (EvalSplit::ValFile, Some(v)) => v.clone(),
+            // No val file: the split stays as it was.
+            (EvalSplit::ValFile, None) => return self,
+            _ => split.held_out(&self.views),
+        };
         self.split = split;
         self
+    }
+
+    /// A nerfstudio folder (`transforms.json` and no `sparse/0`): the frames of
+    /// `transforms.json` and, when present, `transforms_val.json` (the held-out views), images
+    /// at each frame's `file_path`, initial points from `ply_file_path` (grey; in the file's
+    /// world, `applied_transform` undone), `plot.json` if present.
+    fn open_nerfstudio(root: PathBuf) -> Result<Dataset> {
+        use crate::geometry::nerfstudio::Transforms;
+        let mut views = Vec::new();
+        let mut files = Vec::new();
+        let mut val = Vec::new();
+        let mut points3d = Vec::new();
+        let mut model_files = Vec::new();
+        for (name, is_val) in [("transforms.json", false), ("transforms_val.json", true)] {
+            let path = root.join(name);
+            if is_val && !path.is_file() {
+                continue;
+            }
+            model_files.push(name.to_string());
+            let t: Transforms = atomic::read_json(&path)?;
+            let vs = t.to_views(&path)?;
+            val.extend(std::iter::repeat_n(is_val, vs.len()));
+            files.extend(t.frames.iter().map(|f| f.file_path.trim_start_matches("./").to_string()));
+            views.extend(vs);
+            if let (false, Some(ply)) = (is_val, &t.ply_file_path) {
+                let rel = ply.trim_start_matches("./").to_string();
+                let ply_path = root.join(&rel);
+                model_files.push(rel);
+                for (i, p) in super::ply::read_ply_points(&ply_path)?.into_iter().enumerate() {
+                    let xyz = t.point_to_world([f64::from(p[0]), f64::from(p[1]), f64::from(p[2])], &path)?;
+                    points3d.push(Point3D { id: i as u64 + 1, xyz, rgb: [128, 128, 128], error: 0.0 });
+                }
+            }
+        }
+        let mut image_names = BTreeMap::new();
+        for (v, rel) in views.iter().zip(&files) {
+            if !root.join(rel).is_file() {
+                return Err(StoreError::invalid(
+                    root.join(rel),
+                    format!("missing: image of frame {} listed in a transforms file is not there", v.name),
+                ));
+            }
+            if image_names.insert(v.name.clone(), rel.clone()).is_some() {
+                return Err(StoreError::invalid(
+                    &root,
+                    format!("view name {} appears twice in the transforms files", v.name),
+                ));
+            }
+        }
+        let plot_path = root.join("plot.json");
+        let plot = if plot_path.exists() { Some(PlotInfo::read(&plot_path)?) } else { None };
+        let has_val = val.iter().any(|&v| v);
+        let (split, held_out) = if has_val {
+            (EvalSplit::ValFile, val.clone())
+        } else {
+            let split = EvalSplit::default_for(views.iter().map(|v| v.name.as_str()));
+            let h = split.held_out(&views);
+            (split, h)
+        };
+        let masks_root = root.clone();
+        Ok(Dataset {
+            root,
+            views,
+            points3d,
+            plot,
+            image_names,
+            release_masks: BTreeMap::new(),
+            masks_root,
+            split,
+            held_out,
+            val_file: has_val.then_some(val),
+            model_files,
+        })
+    }
+
+    /// The files the cameras (and points) were read from, relative to the root: `sparse/0/*`
+    /// of a COLMAP model, the transforms files (and the points' PLY) of a nerfstudio folder.
+    pub fn model_files(&self) -> &[String] {
+        &self.model_files
     }
 
     /// The rule that holds views out of training.
@@ -311,7 +415,7 @@ impl Dataset {
     /// model does not list).
     pub fn image_path(&self, view: &str) -> PathBuf {
         match self.image_names.get(view) {
-            Some(name) => self.root.join("images").join(name),
+            Some(rel) => self.root.join(rel),
             None => self.root.join("images").join(format!("{view}.png")),
         }
     }
