@@ -320,6 +320,27 @@ pub struct MqttConfig {
     /// Largest `cmd/scan` payload taken, bytes (default 64 KiB, at most 16 MiB); larger ones
     /// are rejected with a `command_rejected` event.
     pub max_command_bytes: usize,
+    /// Home Assistant MQTT discovery (`[mqtt.homeassistant]`), off by default.
+    pub homeassistant: HomeAssistantConfig,
+}
+
+/// `[mqtt.homeassistant]`: retained discovery documents for the rig's status and each plot's
+/// per-row means ([`crate::publish::homeassistant`]).
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HomeAssistantConfig {
+    pub enabled: bool,
+    /// Home Assistant's discovery prefix (its own default `homeassistant`).
+    pub discovery_prefix: String,
+}
+
+impl Default for HomeAssistantConfig {
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            discovery_prefix: crate::publish::homeassistant::DEFAULT_DISCOVERY_PREFIX.into(),
+        }
+    }
 }
 
 impl Default for MqttConfig {
@@ -332,6 +353,7 @@ impl Default for MqttConfig {
             username: None,
             password_file: None,
             max_command_bytes: crate::publish::command::DEFAULT_MAX_COMMAND_BYTES,
+            homeassistant: HomeAssistantConfig::default(),
         }
     }
 }
@@ -613,6 +635,12 @@ impl Config {
                 "mqtt.prefix".into(),
                 format!("must be a non-empty topic without wildcards, found {:?}", mq.prefix),
             );
+        }
+
+        if let Err(e) =
+            crate::publish::homeassistant::check_discovery_prefix(&mq.homeassistant.discovery_prefix)
+        {
+            push("mqtt.homeassistant.discovery_prefix".into(), e);
         }
 
         let limit = crate::publish::client::MAX_COMMAND_BYTES_LIMIT;

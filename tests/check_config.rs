@@ -51,6 +51,12 @@ fn each_bad_value_is_named_by_its_key_path() {
             "[0, 1]",
         ),
         ("timezone = \"Europe/Zurich\"", "timezone = \"Zurich\"", "schedule.timezone", "IANA"),
+        (
+            "keepalive_s = 30\n",
+            "keepalive_s = 30\n[mqtt.homeassistant]\nenabled = true\ndiscovery_prefix = \"ha/#\"\n",
+            "mqtt.homeassistant.discovery_prefix",
+            "wildcards",
+        ),
     ];
     for (from, to, key, words) in cases {
         let text = demo();

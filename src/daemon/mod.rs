@@ -279,6 +279,7 @@ async fn open(
         e => DaemonError::Publish(e),
     })?;
     popts.credentials = credentials;
+    popts.discovery = ops::discovery(&cfg).map_err(|e| DaemonError::Usage(e.to_string()))?.map(Arc::new);
     let cfg = Arc::new(cfg);
     let hw_cfg = cfg.clone();
     let hw = tokio::task::spawn_blocking(move || Hardware::open(hw_cfg))

@@ -1,5 +1,6 @@
-//! Operations glue: MQTT credentials (never in the config) and systemd notifications
-//! (`Type=notify`: READY, STATUS, WATCHDOG, STOPPING; no-ops outside systemd).
+//! Operations glue: MQTT credentials (never in the config), the Home Assistant discovery
+//! documents of the configured plots, and systemd notifications (`Type=notify`: READY, STATUS,
+//! WATCHDOG, STOPPING; no-ops outside systemd).
 //!
 //! The password is read from `mqtt.password_file`, or else from
 //! `$CREDENTIALS_DIRECTORY/mqtt-password` (systemd `LoadCredential=mqtt-password:...`); the
@@ -11,8 +12,8 @@ use std::time::Duration;
 use sd_notify::NotifyState;
 
 use super::DaemonError;
-use crate::config::MqttConfig;
-use crate::publish::Credentials;
+use crate::config::{Config, MqttConfig};
+use crate::publish::{Credentials, Discovery, DiscoveryPlot, PublishError, Topics};
 
 /// Name of the systemd credential holding the MQTT password.
 pub const PASSWORD_CREDENTIAL: &str = "mqtt-password";
@@ -43,6 +44,25 @@ pub fn load_credentials(cfg: &MqttConfig) -> Result<Option<Credentials>, DaemonE
             Ok(Some(Credentials { username: u.clone(), password: pw.to_string() }))
         }
     }
+}
+
+/// The Home Assistant discovery documents of `cfg`'s rig and plots, when
+/// `mqtt.homeassistant.enabled`.
+pub fn discovery(cfg: &Config) -> Result<Option<Discovery>, PublishError> {
+    let ha = &cfg.mqtt.homeassistant;
+    if !ha.enabled {
+        return Ok(None);
+    }
+    let topics = Topics::from_config(&cfg.mqtt, &cfg.rig.id)?;
+    let plots: Vec<DiscoveryPlot> = cfg
+        .plots
+        .iter()
+        .map(|p| DiscoveryPlot {
+            id: p.id.clone(),
+            rows: p.rows.iter().map(|r| (r.index, r.genotype.clone())).collect(),
+        })
+        .collect();
+    Discovery::new(&ha.discovery_prefix, &topics, &cfg.rig.id, &plots).map(Some)
 }
 
 fn notify(state: &[NotifyState<'_>]) {
@@ -81,6 +101,25 @@ pub fn watchdog_interval() -> Option<Duration> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn discovery_covers_every_configured_plot_and_row_only_when_enabled() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/fip.toml");
+        let mut cfg = Config::load(&path).unwrap();
+        assert!(cfg.mqtt.homeassistant.enabled, "fip.toml shows discovery on");
+        let rows: usize = cfg.plots.iter().map(|p| p.rows.len()).sum();
+        let d = discovery(&cfg).unwrap().unwrap();
+        assert_eq!(d.entries().len(), 3 + cfg.plots.len() + 3 * rows);
+        let first_row = &cfg.plots[0].rows[0];
+        let doc = d
+            .entries()
+            .iter()
+            .find(|e| e.topic.ends_with(&format!("_row{}_length_cm/config", first_row.index)))
+            .expect("a length sensor for the first row");
+        assert!(doc.payload.contains(&first_row.genotype), "{}", doc.payload);
+        cfg.mqtt.homeassistant.enabled = false;
+        assert!(discovery(&cfg).unwrap().is_none());
+    }
 
     #[test]
     fn credentials_from_a_file_and_their_errors() {

@@ -2,13 +2,17 @@
 //! PUBACK tracking and the `cmd/scan` subscription.
 //!
 //! Connection: MQTT 3.1.1, clean session, last will `status` = `offline` (retained, QoS 1).
-//! A `cmd/scan` payload over `max_command_bytes` is rejected with an event; packets are read up
-//! to 16 MiB so that such a command never costs the connection (3.1.1 has no way to ask the
-//! broker for a smaller limit; a larger packet still drops it — set the broker's
-//! `message_size_limit` below 16 MiB where publishers are not trusted).
+//! A `cmd/scan` payload over `max_command_bytes` is rejected with an event; every packet up to
+//! MQTT's own maximum (256 MiB) is read so that no message costs the connection (3.1.1 has no
+//! way to ask the broker for a smaller limit). The price is memory: rumqttc's read buffer grows
+//! to the largest packet received, so where publishers are not trusted set the broker's
+//! `message_size_limit` (Mosquitto) or an ACL on `cmd/scan` to bound it.
 //! After every CONNACK the task publishes `status` = `online` (retained), subscribes to
 //! `cmd/scan` (QoS 1), re-publishes the latest `state` (retained) and sends the outbox, oldest
-//! first, at most `window` summaries in flight. When the connection fails it retries with
+//! first, at most `window` summaries in flight. With Home Assistant discovery configured
+//! ([`PublisherOptions::discovery`]) it also subscribes to `<discovery_prefix>/status` and
+//! publishes every discovery document (retained), at most [`DISCOVERY_BATCH`] requests queued
+//! at a time so summaries are never starved; Home Assistant's `online` there sends them again. When the connection fails it retries with
 //! exponential backoff (`reconnect_min` doubling up to `reconnect_max`, reset on connect).
 //! [`Publisher::shutdown`] publishes `status` = `stopped` (retained), waits for its PUBACK and
 //! sends DISCONNECT, so the broker discards the will; dropping the [`Publisher`] (or a crash)
@@ -57,6 +61,8 @@ pub const MAX_COMMAND_BYTES_LIMIT: usize = 16 * 1024 * 1024;
 /// an event. Memory follows the packets actually received (the buffer grows to the largest
 /// one), not this bound.
 const MAX_INCOMING_PACKET: usize = 268_435_455 + 5;
+/// Discovery documents handed to rumqttc while fewer than this many requests wait in its queue.
+pub const DISCOVERY_BATCH: usize = 16;
 /// Largest outgoing MQTT packet: any outbox payload plus topic and header.
 const MAX_OUTGOING_PACKET: usize = MAX_PAYLOAD_BYTES + 64 * 1024;
 
@@ -92,6 +98,8 @@ pub struct PublisherOptions {
     /// Username and password for the broker; `None`: anonymous. Never from the config file
     /// (the daemon reads the password from a file or a systemd credential).
     pub credentials: Option<Credentials>,
+    /// Home Assistant discovery documents; `None` (the default): none are published.
+    pub discovery: Option<std::sync::Arc<super::Discovery>>,
 }
 
 /// Broker login. `Debug` never shows the password, so options and errors can be logged.
@@ -129,6 +137,7 @@ impl PublisherOptions {
             command_capacity: 8,
             max_command_bytes: cfg.max_command_bytes,
             credentials: None,
+            discovery: None,
         };
         o.validate()?;
         Ok(o)
@@ -408,6 +417,8 @@ struct Worker {
     finished: bool,
     /// Recorded events stored so far (numbers their `msg_id`s).
     events_recorded: u64,
+    /// Index of the next discovery document to send on this connection (`len`: all sent).
+    discovery_next: usize,
 }
 
 impl Worker {
@@ -436,6 +447,7 @@ impl Worker {
             shutdown: None,
             finished: false,
             events_recorded: 0,
+            discovery_next: usize::MAX,
             opts,
         }
     }
@@ -695,10 +707,15 @@ impl Worker {
             Event::Incoming(Packet::PubAck(ack)) => self.on_puback(ack.pkid),
             Event::Incoming(Packet::Publish(p)) => self.on_message(p),
             Event::Incoming(Packet::SubAck(s)) => {
-                if s.return_codes.iter().any(|c| matches!(c, SubscribeReasonCode::Failure)) {
+                // One SUBSCRIBE per connection: `cmd/scan` first, then the discovery birth topic.
+                let refused = |i: usize| matches!(s.return_codes.get(i), Some(SubscribeReasonCode::Failure));
+                if refused(0) {
                     self.note_error(format!("broker refused the subscription to {}", self.topics.cmd_scan()));
                 } else {
                     self.update_link(|l| l.subscribed = true);
+                }
+                if let (true, Some(d)) = (refused(1), &self.opts.discovery) {
+                    self.note_error(format!("broker refused the subscription to {}", d.birth_topic()));
                 }
             }
             Event::Outgoing(Outgoing::Publish(pkid)) => {
@@ -712,6 +729,7 @@ impl Worker {
                 if pkid != 0 {
                     self.inflight.insert(pkid, tag);
                 }
+                self.send_discovery();
             }
             Event::Outgoing(Outgoing::AwaitAck(_)) => self.collided = self.sent.pop_front(),
             Event::Outgoing(Outgoing::Disconnect) if self.shutdown.is_some() => self.finish_shutdown(true),
@@ -733,12 +751,31 @@ impl Worker {
         });
         let status = self.topics.status();
         self.publish(Tag::Other, &status, true, Status::Online.as_str());
-        if let Err(e) = self.client.try_subscribe(self.topics.cmd_scan(), QoS::AtLeastOnce) {
+        let mut filters = vec![rumqttc::SubscribeFilter::new(self.topics.cmd_scan(), QoS::AtLeastOnce)];
+        if let Some(d) = &self.opts.discovery {
+            filters.push(rumqttc::SubscribeFilter::new(d.birth_topic().to_string(), QoS::AtLeastOnce));
+        }
+        if let Err(e) = self.client.try_subscribe_many(filters) {
             self.note_error(format!("cannot subscribe to {}: {e}", self.topics.cmd_scan()));
         }
         self.send_state();
         self.refresh_outbox_len();
         self.send_rows();
+        self.discovery_next = 0;
+        self.send_discovery();
+    }
+
+    /// Hands the next discovery documents to rumqttc while its queue is short; called again
+    /// whenever rumqttc takes a publish from the queue.
+    fn send_discovery(&mut self) {
+        let Some(d) = self.opts.discovery.clone() else { return };
+        while self.connected && self.shutdown.is_none() && self.sent.len() < DISCOVERY_BATCH {
+            let Some(e) = d.entries().get(self.discovery_next) else { return };
+            if !self.publish(Tag::Other, &e.topic, true, e.payload.clone()) {
+                return;
+            }
+            self.discovery_next += 1;
+        }
     }
 
     fn on_puback(&mut self, pkid: u16) {
@@ -766,6 +803,16 @@ impl Worker {
     }
 
     fn on_message(&mut self, p: Publish) {
+        if let Some(d) = &self.opts.discovery {
+            if p.topic == d.birth_topic() {
+                if p.payload.as_ref() == b"online" {
+                    tracing::info!("Home Assistant is online; sending the discovery documents again");
+                    self.discovery_next = 0;
+                    self.send_discovery();
+                }
+                return;
+            }
+        }
         if p.topic != self.topics.cmd_scan() {
             tracing::debug!("MQTT message on unexpected topic {} ignored", p.topic);
             return;

@@ -9,6 +9,7 @@
 //!   the phenotype row summaries and ANOVA), `state`, `stats` and `events`;
 //! - [`command`]: the `cmd/scan` payload schema and its validation;
 //! - [`outbox`]: the persistent store-and-forward queue of summaries (SQLite, WAL);
+//! - [`homeassistant`]: the Home Assistant discovery documents (sensors reading the topics above);
 //! - [`client`]: the [`Publisher`] task on `rumqttc`: last will, `status`, reconnect with
 //!   backoff, outbox drain and PUBACK tracking, `cmd/scan` subscription.
 //!
@@ -23,6 +24,7 @@ pub mod broker;
 pub mod client;
 pub mod command;
 pub mod error;
+pub mod homeassistant;
 pub mod outbox;
 pub mod payload;
 pub mod topics;
@@ -31,6 +33,7 @@ pub use broker::BrokerUrl;
 pub use client::{Credentials, Link, Publisher, PublisherOptions};
 pub use command::ScanCommand;
 pub use error::{PublishError, Result};
+pub use homeassistant::{Discovery, DiscoveryPlot};
 pub use outbox::{Outbox, OutboxEntry};
 pub use payload::{
     EventPayload, LastScan, Phase, PlotSummary, Quality, RowTraits, ScanOutcome, Severity, StatePayload,
