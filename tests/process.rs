@@ -150,19 +150,41 @@ fn heads_and_accuracy_are_consistent_with_ground_truth() {
 }
 
 #[test]
-fn report_is_written_with_valid_pngs_it_links() {
+fn report_is_one_self_contained_page_embedding_the_pngs_it_writes() {
+    use base64::Engine as _;
     let (out, _) = first_run();
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();
     assert!(html.starts_with("<!DOCTYPE html>") && html.trim_end().ends_with("</html>"));
-    let links: Vec<&str> = html.split("src=\"").skip(1).map(|s| s.split('"').next().unwrap()).collect();
+    assert!(!html.contains("href=") && !html.contains("http"), "no link leaves the page");
+    let srcs: Vec<&str> = html.split("src=\"").skip(1).map(|s| s.split('"').next().unwrap()).collect();
+    let embedded: Vec<Vec<u8>> = srcs
+        .iter()
+        .map(|s| {
+            let b64 =
+                s.strip_prefix("data:image/png;base64,").unwrap_or_else(|| panic!("not embedded: {s:.60}"));
+            base64::engine::general_purpose::STANDARD.decode(b64).unwrap()
+        })
+        .collect();
     for want in ["report-rows.png", "report-gt.png", "report-timings.png", "report-heldout-p1_c11.png"] {
-        assert!(links.contains(&want), "{want} not linked: {links:?}");
-    }
-    for l in &links {
-        assert!(!l.contains('/') && !l.starts_with("http"), "link {l} is not a relative file");
-        let bytes = std::fs::read(out.join(l)).unwrap();
-        assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{l}");
+        let bytes = std::fs::read(out.join(want)).unwrap();
+        assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{want}");
         image::load_from_memory(&bytes).unwrap();
+        assert!(embedded.contains(&bytes), "{want} is not the image embedded in the page");
+    }
+    // What a breeder reads: genotypes, units, p-values, a zone on the capture time.
+    for label in ["length (cm)", "volume (cm³)", "genotype", "UTC"] {
+        assert!(html.contains(label), "{label} missing");
+    }
+    // Each trait's ANOVA row shows a p-value or says why there is none.
+    let anova =
+        html.split("ANOVA across rows").nth(1).and_then(|t| t.split("</table>").next()).expect("ANOVA table");
+    for t in ["length (cm)", "width (cm)", "volume (cm³)"] {
+        let row =
+            anova.split(&format!("<td>{t}</td>")).nth(1).and_then(|r| r.split("</tr>").next()).expect(t);
+        assert!(
+            row.contains("p &lt; 0.001") || row.contains("p = ") || row.contains("not computable: "),
+            "{t}: {row}"
+        );
     }
 }
 

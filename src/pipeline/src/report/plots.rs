@@ -3,13 +3,14 @@
 //! not built). Text uses DejaVu Sans embedded from the `dejavu` crate through plotters'
 //! `ab_glyph` feature: no fontconfig, no system fonts.
 
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 use std::sync::OnceLock;
 
 use image::RgbImage;
 use plotters::coord::Shift;
 use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
 
 use super::ReportError;
 use wheat3dgs_core::store::atomic::write_atomic;
@@ -39,8 +40,9 @@ fn draw_err<E: std::fmt::Debug>(e: E) -> ReportError {
     ReportError::Draw(format!("{e:?}"))
 }
 
-/// Encodes an RGB buffer as PNG and writes it atomically.
-pub fn write_png(path: &Path, rgb: &[u8], width: u32, height: u32) -> Result<(), ReportError> {
+/// Encodes an RGB buffer as PNG, writes it atomically and returns the PNG bytes (which the
+/// page embeds).
+pub fn write_png(path: &Path, rgb: &[u8], width: u32, height: u32) -> Result<Vec<u8>, ReportError> {
     let mut png = Vec::new();
     image::ImageEncoder::write_image(
         image::codecs::png::PngEncoder::new(&mut png),
@@ -51,16 +53,16 @@ pub fn write_png(path: &Path, rgb: &[u8], width: u32, height: u32) -> Result<(),
     )
     .map_err(|err| StoreError::Image { path: path.to_path_buf(), err })?;
     write_atomic(path, &png)?;
-    Ok(())
+    Ok(png)
 }
 
-/// Draws `f` on a white `width` x `height` canvas and writes it as PNG.
+/// Draws `f` on a white `width` x `height` canvas, writes it as PNG and returns the PNG bytes.
 fn canvas(
     path: &Path,
     width: u32,
     height: u32,
     f: impl FnOnce(&DrawingArea<BitMapBackend<'_>, Shift>) -> Result<(), ReportError>,
-) -> Result<(), ReportError> {
+) -> Result<Vec<u8>, ReportError> {
     font()?;
     let mut buf = vec![255u8; width as usize * height as usize * 3];
     {
@@ -95,7 +97,8 @@ fn range(values: impl Iterator<Item = f64>) -> Option<(f64, f64)> {
     Some((lo - pad, hi + pad))
 }
 
-fn unit(t: Trait) -> &'static str {
+/// The trait with its unit, as the report's axes and table headers name it: `length (cm)`.
+pub fn unit(t: Trait) -> &'static str {
     match t {
         Trait::Length => "length (cm)",
         Trait::Width => "width (cm)",
@@ -103,26 +106,86 @@ fn unit(t: Trait) -> &'static str {
     }
 }
 
+/// `name` cut to at most `max` characters, with `…` when cut.
+fn fit(name: &str, max: usize) -> String {
+    if name.chars().count() <= max {
+        name.to_string()
+    } else {
+        let mut s: String = name.chars().take(max.saturating_sub(1)).collect();
+        s.push('…');
+        s
+    }
+}
+
+/// The x-axis name of a row: its genotype, or `row <n>` when the row has none.
+fn row_label(row: u32, genotypes: &BTreeMap<u32, String>) -> String {
+    match genotypes.get(&row).map(|g| g.trim()) {
+        Some(g) if !g.is_empty() => g.to_string(),
+        _ => format!("row {row}"),
+    }
+}
+
+/// Draws the legend: per entry a swatch (a box with its median line and a head dot in the
+/// series colour) and its label, left to right from `x`; returns the x after the last entry.
+fn legend(
+    area: &DrawingArea<BitMapBackend<'_>, Shift>,
+    entries: &[(RGBColor, &str)],
+    mut x: i32,
+    y: i32,
+) -> Result<i32, ReportError> {
+    let style = (FONT, 15).into_text_style(area);
+    for &(colour, label) in entries {
+        area.draw(&Rectangle::new([(x, y), (x + 24, y + 14)], colour.mix(0.18).filled()))
+            .map_err(draw_err)?;
+        area.draw(&Rectangle::new([(x, y), (x + 24, y + 14)], colour.stroke_width(1))).map_err(draw_err)?;
+        area.draw(&PathElement::new(vec![(x, y + 7), (x + 24, y + 7)], colour.stroke_width(2)))
+            .map_err(draw_err)?;
+        area.draw(&Circle::new((x + 12, y + 7), 3, colour.filled())).map_err(draw_err)?;
+        area.draw_text(label, &style, (x + 30, y)).map_err(draw_err)?;
+        let (w, _) = area.estimate_text_size(label, &style).map_err(draw_err)?;
+        x += 30 + i32::try_from(w).unwrap_or(200) + 28;
+    }
+    Ok(x)
+}
+
 /// Per-row distributions of length, width and volume: a box (quartiles, median, min–max
 /// whiskers) and every head as a point, estimates in blue and, when given, ground truth in
-/// orange beside them. Points are spread sideways by a fixed sequence (no randomness).
-pub fn trait_rows_png(path: &Path, est: &[HeadRecord], gt: Option<&[HeadRecord]>) -> Result<(), ReportError> {
+/// orange beside them; the x axis names each row by its genotype (`genotypes`: row number →
+/// genotype, from the summary; rows listed there without heads are shown with n = 0), the
+/// number of heads of each box is written above it, and a legend names the colours. Points
+/// are spread sideways by a fixed sequence (no randomness). Returns the PNG bytes.
+pub fn trait_rows_png(
+    path: &Path,
+    est: &[HeadRecord],
+    gt: Option<&[HeadRecord]>,
+    genotypes: &BTreeMap<u32, String>,
+) -> Result<Vec<u8>, ReportError> {
     canvas(path, 1500, 480, |root| {
         let (top, body) = root.split_vertically(36);
-        let legend = if gt.is_some() { "blue: this scan    orange: ground truth" } else { "blue: this scan" };
+        let title_style = (FONT, 18).into_text_style(&top);
+        let title = "Traits per row (genotype)";
+        top.draw_text(title, &title_style, (12, 9)).map_err(draw_err)?;
+        let (tw, _) = top.estimate_text_size(title, &title_style).map_err(draw_err)?;
+        let mut entries = vec![(EST, "estimate (this scan)")];
+        if gt.is_some() {
+            entries.push((GT, "ground truth (simulated plot)"));
+        }
+        let x = legend(&top, &entries, 12 + i32::try_from(tw).unwrap_or(240) + 40, 11)?;
         top.draw_text(
-            &format!("Traits per row (= genotype)    {legend}"),
-            &(FONT, 18).into_text_style(&top),
-            (12, 10),
+            "box: quartiles, line: median, whiskers: min–max, dots: heads, n: heads in the box",
+            &(FONT, 13).into_text_style(&top).color(&BLACK.mix(0.7)),
+            (x, 12),
         )
         .map_err(draw_err)?;
         let rows: Vec<u32> = est
             .iter()
             .chain(gt.unwrap_or(&[]))
             .map(|h| h.row)
+            .chain(genotypes.keys().copied())
             .collect::<BTreeSet<u32>>()
             .into_iter()
             .collect();
+        let lines = if gt.is_some() { 2 } else { 1 };
         for (area, t) in body.split_evenly((1, 3)).iter().zip(Trait::ALL) {
             let values = |hs: &[HeadRecord], row: u32| {
                 let mut v: Vec<f64> = hs.iter().filter(|h| h.row == row).filter_map(|h| t.of(h)).collect();
@@ -140,16 +203,26 @@ pub fn trait_rows_png(path: &Path, est: &[HeadRecord], gt: Option<&[HeadRecord]>
                 continue;
             };
             let n = rows.len().max(1);
+            let (margin, x_area, y_area) = (10u32, 44u32, 55u32);
+            let (w_px, h_px) = area.dim_in_pixel();
+            let plot_w = f64::from(w_px.saturating_sub(2 * margin + y_area).max(1));
+            let plot_h = f64::from(h_px.saturating_sub(2 * margin + x_area).max(60));
+            // Room above the data for the "n = k" lines (15 px each).
+            let label_px = 15.0 * f64::from(lines) + 4.0;
+            let hi = hi + (hi - lo) * label_px / (plot_h - label_px).max(1.0);
+            let px_per_row = plot_w / n as f64;
+            let max_chars = ((px_per_row / 7.5).floor() as usize).max(3);
+            let names: Vec<String> = rows.iter().map(|&r| fit(&row_label(r, genotypes), max_chars)).collect();
             let mut chart = ChartBuilder::on(area)
-                .margin(10)
-                .x_label_area_size(30)
-                .y_label_area_size(55)
+                .margin(margin)
+                .x_label_area_size(x_area)
+                .y_label_area_size(y_area)
                 .build_cartesian_2d(-0.5f64..(n as f64 - 0.5), lo..hi)
                 .map_err(draw_err)?;
             let fmt = |x: &f64| {
                 let i = x.round();
-                if (x - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < rows.len() {
-                    format!("row {}", rows[i as usize])
+                if (x - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < names.len() {
+                    names[i as usize].clone()
                 } else {
                     String::new()
                 }
@@ -159,21 +232,33 @@ pub fn trait_rows_png(path: &Path, est: &[HeadRecord], gt: Option<&[HeadRecord]>
                 .disable_x_mesh()
                 .x_labels(2 * n + 1)
                 .x_label_formatter(&fmt)
+                .x_desc("genotype")
                 .y_desc(unit(t))
                 .label_style((FONT, 13))
                 .axis_desc_style((FONT, 14))
                 .draw()
                 .map_err(draw_err)?;
             for (i, &row) in rows.iter().enumerate() {
-                let sets: [(Option<&[HeadRecord]>, RGBColor, f64); 2] =
-                    [(Some(est), EST, if gt.is_some() { -0.18 } else { 0.0 }), (gt, GT, 0.18)];
-                for (hs, colour, off) in sets {
+                let sets: [(Option<&[HeadRecord]>, RGBColor, f64, i32); 2] =
+                    [(Some(est), EST, if gt.is_some() { -0.18 } else { 0.0 }, 0), (gt, GT, 0.18, 1)];
+                for (hs, colour, off, line) in sets {
                     let Some(hs) = hs else { continue };
                     let v = values(hs, row);
+                    let x = i as f64 + off;
+                    let count =
+                        if px_per_row >= 48.0 { format!("n = {}", v.len()) } else { v.len().to_string() };
+                    let style = (FONT, 12)
+                        .into_text_style(area)
+                        .color(&colour)
+                        .pos(Pos::new(HPos::Center, VPos::Top));
+                    chart
+                        .draw_series(
+                            [EmptyElement::at((x, hi)) + Text::new(count, (0, 2 + 15 * line), style)],
+                        )
+                        .map_err(draw_err)?;
                     if v.is_empty() {
                         continue;
                     }
-                    let x = i as f64 + off;
                     let (q1, med, q3) = (quantile(&v, 0.25), quantile(&v, 0.5), quantile(&v, 0.75));
                     let (mn, mx) = (v[0], v[v.len() - 1]);
                     let bw = 0.13;
@@ -220,8 +305,9 @@ pub struct ScatterPanel {
     pub caption: String,
 }
 
-/// Estimated against ground-truth values, one panel per trait, with the line y = x.
-pub fn gt_scatter_png(path: &Path, panels: &[ScatterPanel]) -> Result<(), ReportError> {
+/// Estimated against ground-truth values, one panel per trait, with the line y = x. Returns
+/// the PNG bytes.
+pub fn gt_scatter_png(path: &Path, panels: &[ScatterPanel]) -> Result<Vec<u8>, ReportError> {
     let n = panels.len().max(1);
     canvas(path, 500 * n as u32, 500, |root| {
         for (area, p) in root.split_evenly((1, n)).iter().zip(panels) {
@@ -260,8 +346,8 @@ pub fn gt_scatter_png(path: &Path, panels: &[ScatterPanel]) -> Result<(), Report
     })
 }
 
-/// Horizontal bars of seconds per stage.
-pub fn timings_png(path: &Path, stages: &[(String, f64)]) -> Result<(), ReportError> {
+/// Horizontal bars of seconds per stage. Returns the PNG bytes.
+pub fn timings_png(path: &Path, stages: &[(String, f64)]) -> Result<Vec<u8>, ReportError> {
     let n = stages.len().max(1);
     canvas(path, 800, 60 + 34 * n as u32, |root| {
         let max = stages.iter().map(|s| s.1).fold(0.0f64, f64::max).max(1e-3) * 1.15;
@@ -309,14 +395,14 @@ pub fn side_by_side(left: &RgbImage, right: &RgbImage) -> RgbImage {
 }
 
 /// A held-out render with its rendered instance masks over it, beside the photo with the
-/// ground-truth masks (when given) or the bare photo.
+/// ground-truth masks (when given) or the bare photo. Returns the PNG bytes.
 pub fn heldout_png(
     path: &Path,
     render: &RgbImage,
     instances: &ViewMasks,
     photo: Option<&RgbImage>,
     gt: Option<&ViewMasks>,
-) -> Result<(), ReportError> {
+) -> Result<Vec<u8>, ReportError> {
     let left = wheat3dgs_perceive::overlay::render_overlay(render, instances);
     let img = match (photo, gt) {
         (Some(p), Some(g)) => side_by_side(&left, &wheat3dgs_perceive::overlay::render_overlay(p, g)),
@@ -340,5 +426,16 @@ mod tests {
         assert!(quantile(&[], 0.5).is_nan());
         assert_eq!(range([2.0, 2.0].into_iter()), Some((1.5, 2.5)));
         assert_eq!(range([f64::NAN].into_iter()), None);
+    }
+
+    #[test]
+    fn rows_are_named_by_genotype_and_long_names_cut() {
+        let g: BTreeMap<u32, String> = [(1, "CH Nara".to_string()), (2, "  ".to_string())].into();
+        assert_eq!(row_label(1, &g), "CH Nara");
+        assert_eq!(row_label(2, &g), "row 2", "blank genotype");
+        assert_eq!(row_label(3, &g), "row 3", "row not in the summary");
+        assert_eq!(fit("CH Nara", 7), "CH Nara");
+        assert_eq!(fit("CH Claro Extra", 7), "CH Cla…");
+        assert_eq!(fit("Ämmerli", 3), "Äm…");
     }
 }
