@@ -15,8 +15,9 @@ fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(cli::log_filter(&args))
         .with_writer(std::io::stderr)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .with_ansi(cli::stderr_colour())
         .init();
+    tracing::debug!(version = env!("CARGO_PKG_VERSION"), "wheatd");
     match cli::run(args) {
         Ok(code) => code,
         Err(e) => {

@@ -188,6 +188,79 @@ fn report_is_one_self_contained_page_embedding_the_pngs_it_writes() {
     }
 }
 
+#[test]
+fn a_downscaled_run_works_scaled_and_writes_full_resolution_files() {
+    use wheat3dgs::geometry::Resolution;
+    use wheat3dgs::store::masks::ViewMasks;
+    let out = tmp_root().join("half");
+    let mut o = opts();
+    // 160 x 121 -> 128 x 97: heads in `tiny` are few pixels across, and the classical detector
+    // (thresholds in pixels) still finds some at this size, not at half of it.
+    o.resolution = Resolution::new(1.25, None).unwrap();
+    let r = pipeline::process(tiny(), &out, &o).unwrap();
+    let ds = wheat3dgs::store::dataset::Dataset::open(tiny()).unwrap();
+    let k = ds.views[0].intrinsics;
+    // The scale is in metrics.json (train's and the pipeline's).
+    let res = &r.metrics.train.resolution;
+    assert_eq!(res.native, [k.width, k.height]);
+    assert_eq!(
+        res.working,
+        [(k.width as f64 / 1.25).round() as u32, (k.height as f64 / 1.25).round() as u32]
+    );
+    assert!((res.scale - 0.8).abs() < 0.01 && res.rule == "downscaled 1.25x", "{res:?}");
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(m["train"]["resolution"]["downscale"], 1.25);
+    // Renders are at the working size; every mask file at the cameras' own.
+    let render = image::open(out.join("train/renders/p1_c11.png")).unwrap();
+    assert_eq!([render.width(), render.height()], res.working);
+    let mut n = 0;
+    for dir in ["masks", "instance_masks"] {
+        for e in std::fs::read_dir(out.join(dir)).unwrap() {
+            let p = e.unwrap().path();
+            if p.extension().is_some_and(|x| x == "json") {
+                let vm = ViewMasks::read(&p).unwrap();
+                assert_eq!((vm.width, vm.height), (k.width, k.height), "{}", p.display());
+                n += 1;
+            }
+        }
+    }
+    assert!(n > ds.views.len(), "{n} mask files");
+    let coco: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("masks.coco.json")).unwrap()).unwrap();
+    assert!(coco["images"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .all(|i| i["width"] == k.width && i["height"] == k.height));
+    // The files map back onto what the stages worked with: each detection, taken to the
+    // working size and back, keeps its outline (IoU with itself >= 0.7 for masks of 20 pixels
+    // or more; a 1.25 factor aliases the smallest).
+    let work = wheat3dgs::store::dataset::Dataset::open(tiny()).unwrap().with_resolution(o.resolution);
+    let mut checked = 0;
+    for v in &work.views {
+        let native = ViewMasks::read(out.join("masks").join(format!("{}.json", v.name))).unwrap();
+        let again = work.masks_to_working(&native).unwrap();
+        assert_eq!((again.width, again.height), (v.intrinsics.width, v.intrinsics.height));
+        let back = work.masks_to_native(&again).unwrap();
+        for (a, b) in native.instances.iter().zip(&back.instances) {
+            if a.area >= 20 {
+                let iou = a.segmentation.iou(&b.segmentation).unwrap();
+                assert!(iou >= 0.7, "{} instance {}: IoU {iou} after the round trip", v.name, a.id);
+                checked += 1;
+            }
+        }
+    }
+    assert!(checked > 0, "the detector found heads at the working size");
+    let (_, full) = first_run();
+    assert!(r.summary.quality.psnr.is_some() && full.summary.quality.psnr.is_some());
+    // Another resolution is another input: detection and training are redone, not reused.
+    o.resolution = Resolution::FULL;
+    let again = pipeline::process(tiny(), &out, &o).unwrap();
+    assert!(again.stages.iter().all(|s| s.status == StageStatus::Ran), "{:?}", statuses(&again));
+    assert_eq!(again.metrics.train.resolution.working, [k.width, k.height]);
+}
+
 /// Copies a result folder (files only, recursively).
 fn copy_dir(from: &Path, to: &Path) {
     std::fs::create_dir_all(to).unwrap();

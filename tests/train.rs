@@ -369,6 +369,33 @@ fn cli_writes_the_ply_the_metrics_and_the_held_out_renders() {
     assert!(!err.contains("[="), "{err}");
 }
 
+#[test]
+fn cli_trains_at_a_lower_resolution_and_says_so() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("result");
+    let (ds, o) = (tiny().to_str().unwrap(), out.to_str().unwrap());
+    let run = wheatd(&["train", ds, "--out", o, "--steps", "5", "--max-resolution", "80"]);
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    assert!(stdout.contains("working at at most 80 px: 80x61 of 160x121"), "{stdout}");
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(m["resolution"]["working"], serde_json::json!([80, 61]));
+    assert_eq!(m["resolution"]["native"], serde_json::json!([160, 121]));
+    assert_eq!(m["resolution"]["max_resolution"], 80);
+    let img = image::open(out.join("renders/p1_c11.png")).unwrap();
+    assert_eq!((img.width(), img.height()), (80, 61));
+    // Bad values are usage errors naming the flag.
+    for (args, flag) in
+        [(["--downscale", "0.5"], "--downscale"), (["--max-resolution", "4"], "--max-resolution")]
+    {
+        let bad = wheatd(&[&["train", ds, "--out", o, "--steps", "5"][..], &args[..]].concat());
+        let err = String::from_utf8_lossy(&bad.stderr);
+        assert_eq!(bad.status.code(), Some(2), "{err}");
+        assert!(err.starts_with(&format!("error: {flag}: ")), "{err}");
+    }
+}
+
 /// A copy of `tiny` as a COLMAP folder that no rig wrote: images named `IMG_<n>.png` with `n`
 /// running backwards (so name order is not the model's listing order).
 fn foreign_copy(to: &Path) {

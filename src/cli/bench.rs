@@ -12,20 +12,22 @@ pub struct Args {
     pub width: u32,
     #[arg(long, default_value_t = 240)]
     pub height: u32,
-    /// Timed steps per backend and scene (after one warm-up step).
+    /// Timed steps per backend and scene, after one warm-up step (default 10: enough for a
+    /// stable steps/s; a benchmark, not a training run).
     #[arg(long, default_value_t = 10)]
     pub steps: u32,
-    /// Vulkan device: auto, an index or a name substring.
-    #[arg(long, default_value = "auto")]
-    pub device: String,
+    /// Vulkan device of the Vulkan runs: auto (the default), an index or a name substring.
+    #[arg(long)]
+    pub device: Option<String>,
     /// Skip the CPU backend.
     #[arg(long)]
     pub no_cpu: bool,
 }
 
 pub fn run(a: Args) -> anyhow::Result<ExitCode> {
-    let report =
-        wheat3dgs::splat::bench::run(&a.gaussians, a.width, a.height, a.steps, &a.device, !a.no_cpu)?;
+    // The Vulkan backend always runs (the CPU one too unless --no-cpu): --device always applies.
+    let device = a.device.as_deref().unwrap_or("auto");
+    let report = wheat3dgs::splat::bench::run(&a.gaussians, a.width, a.height, a.steps, device, !a.no_cpu)?;
     print!("{report}");
     Ok(ExitCode::SUCCESS)
 }

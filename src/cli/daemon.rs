@@ -33,10 +33,12 @@ pub struct DemoArgs {
     /// Broker URL; default: the embedded broker (cargo feature `embedded-broker`).
     #[arg(long)]
     pub mqtt: Option<String>,
-    /// Keep the storage root (scans, results, state) in this folder.
+    /// Output folder: keep the storage root (scans, results, state) here (default: a temporary
+    /// folder, removed at the end).
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Training steps (default 500; a real night uses the config's pipeline.steps).
+    /// Training steps (default 500: the whole night in minutes on 2 cores; a real night uses the
+    /// config's pipeline.steps).
     #[arg(long)]
     pub steps: Option<u32>,
 }

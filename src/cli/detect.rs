@@ -45,15 +45,17 @@ pub struct Args {
     /// Print the report as JSON.
     #[arg(long)]
     pub json: bool,
-    /// Write `masks/`, overlays and `masks.coco.json` under this folder instead of the dataset
-    /// (which is then only read).
+    /// Output folder: write `masks/`, overlays and `masks.coco.json` here instead of into the
+    /// dataset (which is then only read).
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Do not detect: write `masks/<view>.json` from this COCO file (CVAT's or Label Studio's
     /// export with RLE masks, or a `masks.coco.json` of ours); images are matched to views by
     /// file name.
-    #[arg(long, conflicts_with_all = ["detector", "model", "segmenter", "encoder", "decoder", "config", "tta", "out"])]
+    #[arg(long, conflicts_with_all = ["detector", "model", "segmenter", "encoder", "decoder", "config", "tta", "out", "downscale", "max_resolution"])]
     pub import_coco: Option<PathBuf>,
+    #[command(flatten)]
+    pub resolution: wheat3dgs::pipeline::cli::ResolutionArgs,
 }
 
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
@@ -72,7 +74,9 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         json,
         out,
         import_coco,
+        resolution,
     } = args;
+    let resolution = resolution.resolve(wheat3dgs::geometry::Resolution::FULL).map_err(usage)?;
     if let Some(coco) = import_coco {
         let (views, instances) = wheat3dgs::perceive::import_coco(&dataset, &coco)
             .with_context(|| format!("importing {} into {}", coco.display(), dataset.display()))?;
@@ -86,7 +90,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let out = out.unwrap_or_else(|| dataset.clone());
     detect(
         &dataset, &out, detector, model, segmenter, encoder, decoder, config, ort_lib, ep, tta, no_overlay,
-        json,
+        json, resolution,
     )
 }
 
@@ -104,8 +108,9 @@ fn detect(
     tta: bool,
     no_overlay: bool,
     json: bool,
+    resolution: wheat3dgs::geometry::Resolution,
 ) -> anyhow::Result<ExitCode> {
-    use wheat3dgs::perceive::{detect_dataset_into, PerceiveConfig, PerceiveError};
+    use wheat3dgs::perceive::{detect_into, PerceiveConfig, PerceiveError};
     let mut cfg = match &config {
         Some(p) => PerceiveConfig::load(p).map_err(|e| usage(e.to_string()))?,
         None => PerceiveConfig::default(),
@@ -126,7 +131,10 @@ fn detect(
     }
     cfg.yolo.tta |= tta;
     cfg.overlay &= !no_overlay;
-    let report = match detect_dataset_into(dataset, out, &cfg) {
+    let ds = wheat3dgs::store::dataset::Dataset::open(dataset)
+        .with_context(|| format!("detecting heads in {}", dataset.display()))?
+        .with_resolution(resolution);
+    let report = match detect_into(&ds, out, &cfg) {
         Ok(r) => r,
         Err(e @ PerceiveError::Config(_)) => return Err(usage(e.to_string())),
         Err(e) => {

@@ -61,7 +61,8 @@ pub struct MasksArgs {
 pub struct BudgetArgs {
     /// The simulated dataset folder (with gt/).
     pub dataset: PathBuf,
-    /// Output folder (created).
+    /// Output folder: budget.json, <stage>-<method>/heads.csv and the pipeline's result/
+    /// (created).
     #[arg(long)]
     pub out: PathBuf,
     /// A `wheatd process` result of the dataset to measure; default: the pipeline runs into

@@ -26,6 +26,12 @@ mod traits;
     about = "Edge daemon of a wheat phenotyping rig: capture, 3D Gaussian Splatting, wheat head traits, MQTT"
 )]
 pub struct Cli {
+    /// Warnings and errors only, and no progress bars (RUST_LOG, when set, wins).
+    #[arg(short, long, global = true, conflicts_with = "verbose", display_order = 1000)]
+    quiet: bool,
+    /// More log: -v debug, -vv trace, of wheatd's own crates (RUST_LOG, when set, wins).
+    #[arg(short, long, global = true, action = clap::ArgAction::Count, display_order = 1001)]
+    verbose: u8,
     #[command(subcommand)]
     command: Command,
 }
@@ -83,11 +89,23 @@ pub fn usage(msg: impl Into<String>) -> anyhow::Error {
     UsageError(msg.into()).into()
 }
 
-/// The log filter: `RUST_LOG` if set, else `[logging] level` of the config that `run` / `scan` are
-/// given (a config that does not load is reported by the command itself), else the default.
+/// The log filter: `RUST_LOG` if set, else `-q` (warnings and errors) or `-v`/`-vv` (debug /
+/// trace of wheatd's own crates, the others at info / debug), else `[logging] level` of the
+/// config that `run` / `scan` are given (a config that does not load is reported by the command
+/// itself), else the default.
 pub fn log_filter(cli: &Cli) -> tracing_subscriber::EnvFilter {
     if let Ok(f) = tracing_subscriber::EnvFilter::try_from_default_env() {
         return f;
+    }
+    // Target directives match by prefix: `wheat3dgs` covers every `wheat3dgs_*` crate.
+    let flags = match (cli.quiet, cli.verbose) {
+        (true, _) => Some("warn,rumqttd=off"),
+        (false, 0) => None,
+        (false, 1) => Some("info,wheat3dgs=debug,wheatd=debug,rumqttd=off"),
+        (false, _) => Some("debug,wheat3dgs=trace,wheatd=trace,rumqttd=off"),
+    };
+    if let Some(f) = flags {
+        return tracing_subscriber::EnvFilter::new(f);
     }
     let config = match &cli.command {
         Command::Run(a) => Some(&a.config),
@@ -105,7 +123,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Simulate(a) => simulate::run(a),
         Command::Traits(a) => traits::run(a),
         Command::Eval { what } => eval::run(what),
-        Command::Train(a) => train::run(a),
+        Command::Train(a) => train::run(a, cli.quiet),
         Command::BenchSplat(a) => bench::run(a),
         Command::Detect(a) => detect::run(a),
         Command::Segment(a) => segment::run(a),
@@ -115,5 +133,77 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Demo(a) => daemon::demo(a),
         Command::CheckConfig(a) => check_config::run(a),
         Command::Cameras(a) => cameras::run(a),
+    }
+}
+
+/// Whether stderr gets ANSI colour: never when `NO_COLOR` is set and non-empty
+/// (<https://no-color.org>), always when `CLICOLOR_FORCE` is set to anything but `0`, else only
+/// on a terminal.
+pub fn stderr_colour() -> bool {
+    if std::env::var_os("NO_COLOR").is_some_and(|v| !v.is_empty()) {
+        return false;
+    }
+    if std::env::var_os("CLICOLOR_FORCE").is_some_and(|v| !v.is_empty() && v != "0") {
+        return true;
+    }
+    std::io::IsTerminal::is_terminal(&std::io::stderr())
+}
+
+/// The Vulkan device that `--device` names for a command whose backend is `backend` (`cpu` or
+/// `vulkan`): `auto` when absent; a usage error when given with a backend that has no device.
+pub fn vulkan_device(
+    backend: &str,
+    device: Option<&str>,
+) -> anyhow::Result<wheat3dgs::splat::vulkan::DeviceSelector> {
+    match device {
+        Some(_) if backend != "vulkan" => {
+            Err(usage(format!("--device applies to the vulkan backend; --backend {backend} was chosen")))
+        }
+        Some(d) => Ok(d.parse().unwrap_or_else(|e: std::convert::Infallible| match e {})),
+        None => Ok(wheat3dgs::splat::vulkan::DeviceSelector::Auto),
+    }
+}
+
+/// A loss (or any figure) to 4 significant digits: `0.01235`, `0.1235`, `1.235`, `12.35`;
+/// below 1e-4 or from 1e6 in scientific notation (`1.235e-5`).
+pub fn sig4(x: f64) -> String {
+    wheat3dgs::text::significant(x, 4)
+}
+
+/// Prints `value` as the one JSON document on stdout (`--json`).
+pub fn print_json(value: &impl serde::Serialize) -> anyhow::Result<()> {
+    println!("{}", serde_json::to_string_pretty(value)?);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sig4_gives_four_significant_digits() {
+        let cases: &[(f64, &str)] = &[
+            (0.012345678, "0.01235"),
+            (0.1, "0.1000"),
+            (1.23456, "1.235"),
+            (12.3456, "12.35"),
+            (-0.5, "-0.5000"),
+            (0.00012346, "0.0001235"),
+            (0.000012346, "1.235e-5"),
+        ];
+        for &(x, want) in cases {
+            assert_eq!(sig4(x), want, "{x}");
+        }
+    }
+
+    #[test]
+    fn device_is_refused_for_the_cpu_backend_only() {
+        use wheat3dgs::splat::vulkan::DeviceSelector;
+        let e = vulkan_device("cpu", Some("0")).unwrap_err();
+        assert!(e.downcast_ref::<UsageError>().is_some());
+        assert_eq!(e.to_string(), "--device applies to the vulkan backend; --backend cpu was chosen");
+        assert_eq!(vulkan_device("cpu", None).unwrap(), DeviceSelector::Auto);
+        assert_eq!(vulkan_device("vulkan", Some("1")).unwrap(), DeviceSelector::Index(1));
+        assert_eq!(vulkan_device("vulkan", None).unwrap(), DeviceSelector::Auto);
     }
 }

@@ -32,9 +32,10 @@ pub struct Args {
     /// device it falls back to cpu with a warning).
     #[arg(long, default_value = "cpu")]
     pub backend: String,
-    /// Vulkan device for `--backend vulkan`: auto, an index or a name substring.
-    #[arg(long, default_value = "auto")]
-    pub device: String,
+    /// Vulkan device for `--backend vulkan` (an error with `cpu`): auto (the default), an index
+    /// or a name substring.
+    #[arg(long)]
+    pub device: Option<String>,
     /// Print segmentation.json instead of the summary.
     #[arg(long)]
     pub json: bool,
@@ -43,7 +44,7 @@ pub struct Args {
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let Args { dataset, result, masks, criterion, threshold, background_bias, seed, backend, device, json } =
         args;
-    segment(&dataset, &result, &masks, &criterion, threshold, background_bias, seed, &backend, &device, json)
+    segment(&dataset, &result, &masks, &criterion, threshold, background_bias, seed, &backend, device, json)
 }
 
 fn segment(
@@ -55,15 +56,14 @@ fn segment(
     background_bias: f32,
     seed: u64,
     backend: &str,
-    device: &str,
+    device: Option<String>,
     json: bool,
 ) -> anyhow::Result<ExitCode> {
     use wheat3dgs::segment3d::{segment_result_dir_on, SegmentParams};
     let mut params = SegmentParams::from_cli(masks, criterion, threshold, background_bias, seed)
         .map_err(|e| usage(e.to_string()))?;
     params.backend = backend.parse().map_err(|e: wheat3dgs::segment3d::SegmentError| usage(e.to_string()))?;
-    let device: wheat3dgs::splat::vulkan::DeviceSelector =
-        device.parse().map_err(|e| usage(format!("--device: {e}")))?;
+    let device = super::vulkan_device(params.backend.name(), device.as_deref())?;
     let seg = segment_result_dir_on(dataset, result, &params, &device)
         .with_context(|| format!("segmenting {} into {}", dataset.display(), result.display()))?;
     if json {

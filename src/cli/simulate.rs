@@ -14,23 +14,30 @@ pub struct Args {
     /// Size preset: tiny, small, plot or full.
     #[arg(long, default_value = "small")]
     pub preset: String,
-    /// Output dataset folder (created; existing files are overwritten).
+    /// Output folder: the dataset (created; existing files are overwritten).
     #[arg(long)]
     pub out: PathBuf,
     /// Seed of the plot, the images' noise and every other random draw.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Print the summary (dataset info and timings) as JSON.
+    #[arg(long)]
+    pub json: bool,
 }
 
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
-    let Args { preset, out, seed } = args;
-    simulate(&preset, &out, seed)
+    let Args { preset, out, seed, json } = args;
+    simulate(&preset, &out, seed, json)
 }
 
-fn simulate(preset: &str, out: &std::path::Path, seed: u64) -> anyhow::Result<ExitCode> {
+fn simulate(preset: &str, out: &std::path::Path, seed: u64, json: bool) -> anyhow::Result<ExitCode> {
     let preset: Preset = preset.parse().map_err(|e: wheat3dgs::sim::SimError| usage(e.to_string()))?;
     let summary = wheat3dgs::sim::write_dataset(preset, seed, out)
         .with_context(|| format!("simulating preset {preset} into {}", out.display()))?;
+    if json {
+        super::print_json(&summary)?;
+        return Ok(ExitCode::SUCCESS);
+    }
     let i = &summary.info;
     let t = &summary.timings;
     println!(

@@ -14,19 +14,19 @@ pub struct Args {
     /// Output folder (created; existing files are overwritten).
     #[arg(long)]
     pub out: PathBuf,
-    /// Training steps (the reference trains 15000). Shorter runs compress the schedules'
-    /// phases by steps/15000 (densification window, opacity-reset and SH-degree intervals,
-    /// position learning-rate decay); densification stays every 100 steps.
+    /// Training steps (default 15000: the reference's full schedule). Shorter runs compress
+    /// the schedules' phases by steps/15000 (densification window, opacity-reset and SH-degree
+    /// intervals, position learning-rate decay); densification stays every 100 steps.
     #[arg(long, default_value_t = wheat3dgs::splat::train::REFERENCE_STEPS)]
     pub steps: u64,
     /// Compute backend: `cpu` (the reference implementation) or `vulkan` (the whole step on
     /// a Vulkan device; without one it falls back to `cpu` with a warning).
     #[arg(long, default_value = "cpu")]
     pub backend: String,
-    /// Vulkan device for `--backend vulkan`: `auto` (prefers a discrete GPU), an index or a
-    /// name substring as listed in the error for a wrong value.
-    #[arg(long, default_value = "auto")]
-    pub device: String,
+    /// Vulkan device for `--backend vulkan` (an error with `cpu`): `auto` (the default; prefers
+    /// a discrete GPU), an index or a name substring as listed in the error for a wrong value.
+    #[arg(long)]
+    pub device: Option<String>,
     /// Hard cap on the number of Gaussians (edge memory budget); densification keeps the
     /// highest-gradient candidates that fit. No cap by default.
     #[arg(long)]
@@ -42,15 +42,33 @@ pub struct Args {
     /// (`p<pos>_c<cam>`), else one view in 8.
     #[arg(long)]
     pub eval_every: Option<u32>,
+    /// Print metrics.json (the figures of the summary line) instead of the summary.
+    #[arg(long)]
+    pub json: bool,
+    #[command(flatten)]
+    pub resolution: wheat3dgs::pipeline::cli::ResolutionArgs,
 }
 
-pub fn run(args: Args) -> anyhow::Result<ExitCode> {
-    let Args { dataset, out, steps, backend, device, max_gaussians, seed, image_cache_mb, eval_every } = args;
+/// `quiet` (`-q`): no progress bar.
+pub fn run(args: Args, quiet: bool) -> anyhow::Result<ExitCode> {
+    let Args {
+        dataset,
+        out,
+        steps,
+        backend,
+        device,
+        max_gaussians,
+        seed,
+        image_cache_mb,
+        eval_every,
+        json,
+        resolution,
+    } = args;
+    let resolution = resolution.resolve(wheat3dgs::geometry::Resolution::FULL).map_err(usage)?;
     let (dataset, out) = (dataset.as_path(), out.as_path());
     use wheat3dgs::splat::train::{self, BackendKind, TrainConfig, TrainProgress};
     let backend: BackendKind = backend.parse().map_err(|e: train::TrainError| usage(e.to_string()))?;
-    let device: wheat3dgs::splat::vulkan::DeviceSelector =
-        device.parse().map_err(|e| usage(format!("--device: {e}")))?;
+    let device = super::vulkan_device(backend.name(), device.as_deref())?;
     let config = TrainConfig {
         seed,
         max_gaussians,
@@ -59,27 +77,43 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     };
     config.validate().map_err(|e| usage(e.to_string()))?;
     let mut ds = wheat3dgs::store::dataset::Dataset::open(dataset)
-        .with_context(|| format!("training on {}", dataset.display()))?;
+        .with_context(|| format!("training on {}", dataset.display()))?
+        .with_resolution(resolution);
     if let Some(n) = eval_every {
         let split =
             wheat3dgs::geometry::EvalSplit::every(n).map_err(|e| usage(format!("--eval-every: {e}")))?;
         ds = ds.with_eval_split(split);
     }
     let held: Vec<&str> = ds.held_out_views().map(|v| v.name.as_str()).collect();
-    println!(
-        "held out ({}): {} of {} views: {}",
-        ds.eval_split(),
-        held.len(),
-        ds.views.len(),
-        held.join(" ")
-    );
-    let mut progress = TrainProgress::new(steps);
-    let result = train::train_dataset(ds, out, &config, backend, &device, |s| progress.update(s));
-    progress.finish();
+    if !json {
+        println!(
+            "held out ({}): {} of {} views: {}",
+            ds.eval_split(),
+            held.len(),
+            ds.views.len(),
+            held.join(" ")
+        );
+        if ds.is_scaled() {
+            let r = wheat3dgs::splat::train::ResolutionReport::of(&ds);
+            println!(
+                "working at {}: {}x{} of {}x{} (masks and results written at full resolution)",
+                r.rule, r.working[0], r.working[1], r.native[0], r.native[1]
+            );
+        }
+    }
+    let mut progress = (!quiet).then(|| TrainProgress::new(steps));
+    let result = train::train_dataset(ds, out, &config, backend, &device, |s| {
+        progress.iter_mut().for_each(|p| p.update(s))
+    });
+    progress.iter().for_each(TrainProgress::finish);
     let m = result.with_context(|| format!("training on {}", dataset.display()))?;
+    if json {
+        super::print_json(&m)?;
+        return Ok(ExitCode::SUCCESS);
+    }
     let fmt = |v: Option<f32>, d: usize| v.map_or_else(|| "n/a".to_string(), |x| format!("{x:.d$}"));
     println!(
-        "{}: {} steps ({} backend, seed {}) in {:.1} s ({:.2} steps/s): {} Gaussians, final loss {:.4}, \
+        "{}: {} steps ({} backend, seed {}) in {:.1} s ({:.2} steps/s): {} Gaussians, final loss {}, \
          held-out PSNR {} dB SSIM {}, peak memory {}",
         out.display(),
         m.steps,
@@ -88,7 +122,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         m.time_s.train_s,
         m.steps_per_s,
         m.gaussians,
-        m.final_loss,
+        super::sig4(m.final_loss.into()),
         fmt(m.psnr, 2),
         fmt(m.ssim, 3),
         m.peak_rss_bytes.map_or_else(|| "n/a".to_string(), train::memory::human_bytes)

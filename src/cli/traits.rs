@@ -19,7 +19,7 @@ pub struct Args {
     /// The dataset whose training cameras the `hull` cloud is carved in (needed by it only).
     #[arg(long)]
     pub dataset: Option<PathBuf>,
-    /// Output `heads.csv`.
+    /// Output file: the `heads.csv` to write.
     #[arg(long)]
     pub out: PathBuf,
     /// `plot.json` for row/genotype assignment (rows.csv and ANOVA need it).

@@ -493,18 +493,21 @@ pub fn import_coco(root: &Path, coco: &Path) -> Result<(usize, usize), PerceiveE
 /// Views are processed in the dataset's order, one after another (the ONNX sessions and the
 /// classical detector are parallel inside), so the output is deterministic.
 pub fn detect_dataset(root: &Path, cfg: &PerceiveConfig) -> Result<DetectReport, PerceiveError> {
-    detect_dataset_into(root, root, cfg)
+    detect_into(&Dataset::open(root)?, root, cfg)
 }
 
-/// [`detect_dataset`] writing its `masks/` under `masks_root` instead of the dataset (what
-/// `wheatd process` does: detections belong to its result folder; the dataset is only read).
-pub fn detect_dataset_into(
-    root: &Path,
+/// [`detect_dataset`] on an opened dataset `ds`, writing its `masks/` under `masks_root`
+/// (the dataset's root, or a folder of its own: what `wheatd process` and `detect --out` do,
+/// the dataset is then only read). Detection runs on the images at the dataset's working
+/// resolution ([`Dataset::with_resolution`]); the masks files and the COCO file are at the
+/// cameras' own resolution, overlays at the working one.
+pub fn detect_into(
+    ds: &Dataset,
     masks_root: &Path,
     cfg: &PerceiveConfig,
 ) -> Result<DetectReport, PerceiveError> {
     let t0 = Instant::now();
-    let ds = Dataset::open(root)?;
+    let root = ds.root.as_path();
     let mut detector = build_detector(cfg)?;
     let mut segmenter = build_segmenter(cfg)?;
     let writer =
@@ -516,9 +519,10 @@ pub fn detect_dataset_into(
         let img = ds.load_image(&v.name)?;
         let (vm, weight, timings) =
             detect_image_with_weights(detector.as_mut(), segmenter.as_mut(), &v.name, &img)?;
-        writer.write_masks(&vm)?;
+        let native = ds.masks_to_native(&vm)?;
+        writer.write_masks(&native)?;
         match &weight {
-            Some(wm) => writer.write_weight_masks(wm)?,
+            Some(wm) => writer.write_weight_masks(&ds.masks_to_native(wm)?)?,
             None => writer.remove_weight_masks(&v.name)?,
         }
         if cfg.overlay {
@@ -534,10 +538,10 @@ pub fn detect_dataset_into(
         }
         tracing::info!(view = %v.name, instances = vm.instances.len(), "detected");
         views.push(ViewReport { view: v.name.clone(), n_instances: vm.instances.len(), timings, score });
-        all.push(vm);
+        all.push(native);
     }
     // The same masks as one COCO file, for pycocotools, CVAT and Label Studio.
-    let coco = CocoFile::from_views(&all, |view| image_file_name(&ds, view));
+    let coco = CocoFile::from_views(&all, |view| image_file_name(ds, view));
     coco.write(masks_root.join(COCO_FILE))?;
     Ok(DetectReport {
         detector: detector.name().to_string(),

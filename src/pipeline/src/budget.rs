@@ -158,7 +158,8 @@ impl BudgetReport {
 /// Runs the budget on the simulated dataset at `dataset`; writes `OUT/budget.json`,
 /// `OUT/<stage>-<method>/heads.csv` and (for stage b and c) the segmentation reports.
 pub fn budget(dataset: &Path, out: &Path, opts: &BudgetOptions) -> Result<BudgetReport, PipelineError> {
-    let ds = Dataset::open(dataset).map_err(PipelineError::Dataset)?;
+    // As `process` opens it: the same held-out views and working resolution.
+    let ds = super::open_dataset(dataset, &opts.process)?;
     let Some(gt) = ds.gt_heads().map_err(PipelineError::Dataset)? else {
         return Err(PipelineError::Options(format!(
             "{}: not a simulated dataset (no gt/heads.csv): the error budget needs the simulator's ground truth",

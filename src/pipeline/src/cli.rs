@@ -15,12 +15,17 @@ pub struct ProcessArgs {
     /// TOML file whose [pipeline] table (and rig.id) gives the settings; flags override it.
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Training steps (default: the config's pipeline.steps, else 2000).
+    /// Training steps (default: the config's pipeline.steps, 7000 when it has none; without
+    /// --config 2000, short enough for the CPU backend used then; the reference trains 15000).
     #[arg(long)]
     pub steps: Option<u64>,
     /// Training backend: cpu or vulkan (default: the config's, else cpu).
     #[arg(long)]
     pub backend: Option<String>,
+    /// Vulkan device of the vulkan backend (an error with cpu): `auto` (the default; prefers a
+    /// discrete GPU), an index or a name substring.
+    #[arg(long)]
+    pub device: Option<String>,
     /// Hard cap on the number of Gaussians.
     #[arg(long)]
     pub max_gaussians: Option<usize>,
@@ -53,6 +58,41 @@ pub struct ProcessArgs {
     /// Capture time, RFC 3339 (default: the newest image's modification time).
     #[arg(long)]
     pub captured_at: Option<String>,
+    #[command(flatten)]
+    pub resolution: ResolutionArgs,
+}
+
+/// `--downscale F` and `--max-resolution PX`, shared by `train`, `detect` and `process`.
+#[derive(Clone, Debug, Default, clap::Args)]
+pub struct ResolutionArgs {
+    /// Work at the cameras' resolution divided by F (e.g. 4 for the rig's 12 MP frames):
+    /// images are scaled once when read; masks and results are written at full resolution,
+    /// and the scale goes into metrics.json (`pipeline.downscale`; default 1).
+    #[arg(long, value_name = "F")]
+    pub downscale: Option<f64>,
+    /// Work with at most PX pixels on an image's longer side, as Brush's --max-resolution
+    /// (`pipeline.max_resolution`; default: no limit). With --downscale, the stronger applies.
+    #[arg(long, value_name = "PX")]
+    pub max_resolution: Option<u32>,
+}
+
+impl ResolutionArgs {
+    /// The resolution these flags ask for over `base` (a config's); errors name the flag.
+    pub fn resolve(
+        &self,
+        base: wheat3dgs_core::geometry::Resolution,
+    ) -> Result<wheat3dgs_core::geometry::Resolution, String> {
+        let downscale = self.downscale.unwrap_or(base.downscale);
+        let max_side = self.max_resolution.or(base.max_side);
+        wheat3dgs_core::geometry::Resolution::new(downscale, max_side).map_err(|e| {
+            let flag = if self.downscale.is_some() && !(downscale.is_finite() && downscale >= 1.0) {
+                "--downscale"
+            } else {
+                "--max-resolution"
+            };
+            format!("{flag}: {e}")
+        })
+    }
 }
 
 fn opt_err(msg: String) -> PipelineError {
@@ -105,16 +145,19 @@ pub fn options_from_args(a: &ProcessArgs) -> Result<ProcessOptions, PipelineErro
         if steps == 0 {
             return Err(opt_err("--steps must be at least 1".into()));
         }
-        let keep = o.train.clone();
-        o.train = wheat3dgs_splat::train::TrainConfig {
-            seed: keep.seed,
-            max_gaussians: keep.max_gaussians,
-            ..wheat3dgs_splat::train::TrainConfig::for_steps(steps)
-        };
+        // Only the schedule follows the step count: the config's loss weighting
+        // (`head_weight`, `masks/weight/`), initialisation and budget stay.
+        o.train = o.train.with_steps(steps);
     }
     if let Some(b) = &a.backend {
         o.backend =
             b.parse().map_err(|e: wheat3dgs_splat::train::TrainError| opt_err(format!("--backend: {e}")))?;
+    }
+    if let Some(d) = &a.device {
+        if o.backend == wheat3dgs_splat::train::BackendKind::Cpu {
+            return Err(opt_err("--device applies to the vulkan backend; --backend cpu was chosen".into()));
+        }
+        o.device = d.parse().unwrap_or_else(|e: std::convert::Infallible| match e {});
     }
     if let Some(m) = a.max_gaussians {
         if m == 0 {
@@ -135,6 +178,7 @@ pub fn options_from_args(a: &ProcessArgs) -> Result<ProcessOptions, PipelineErro
                 .map_err(|e| opt_err(format!("--eval-every: {e}")))?,
         );
     }
+    o.resolution = a.resolution.resolve(o.resolution).map_err(opt_err)?;
     o.force = a.force;
     if let Some(r) = &a.rig_id {
         o.rig_id = r.clone();
@@ -231,6 +275,29 @@ mod tests {
             let e = options_from_args(&a).unwrap_err().to_string();
             assert!(e.contains(want) && !e.contains('\n'), "{e}");
         }
+    }
+
+    /// Regression: `--steps` rebuilt the training config from the reference, so every run
+    /// given a step count trained unweighted (`head_weight` 1) whatever the config said.
+    #[test]
+    fn steps_flag_keeps_the_configs_loss_weighting_and_initialisation() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("c.toml");
+        std::fs::write(&p, "[pipeline]\nsteps = 7000\nhead_weight = 2.5\ninit_without_points = \"random\"\n")
+            .unwrap();
+        let base = options_from_args(&ProcessArgs { config: Some(p.clone()), ..Default::default() }).unwrap();
+        let short =
+            options_from_args(&ProcessArgs { config: Some(p), steps: Some(2000), ..Default::default() })
+                .unwrap();
+        assert_eq!((base.train.head_weight, short.train.head_weight), (2.5, 2.5));
+        assert_eq!(short.train.no_points_init, base.train.no_points_init);
+        assert_eq!(short.train.weight_masks, base.train.weight_masks);
+        let want = wheat3dgs_splat::train::TrainConfig::for_steps(2000);
+        assert_eq!((short.train.steps, short.train.densify.until_step), (2000, want.densify.until_step));
+        assert_eq!(short.train.sh_degree_interval, want.sh_degree_interval);
+        // Without a config the default weighting stays too.
+        let o = options_from_args(&ProcessArgs { steps: Some(300), ..Default::default() }).unwrap();
+        assert_eq!(o.train.head_weight, crate::DEFAULT_HEAD_WEIGHT);
     }
 
     #[test]

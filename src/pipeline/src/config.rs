@@ -55,6 +55,13 @@ pub struct PipelineConfig {
     /// Hold out one view in N (by name, starting with the first) for evaluation; 0 (the
     /// default) = cameras 11 and 12 of every rig position for rig view names, else one in 8.
     pub eval_every: u32,
+    /// Work at the cameras' resolution divided by this factor (1, the default: full
+    /// resolution): images are scaled once when read, masks and results are written at full
+    /// resolution.
+    pub downscale: f64,
+    /// Work with at most this many pixels on an image's longer side (0, the default: no
+    /// limit); with `downscale`, whichever shrinks an image more applies.
+    pub max_resolution: u32,
 }
 
 impl Default for PipelineConfig {
@@ -73,6 +80,8 @@ impl Default for PipelineConfig {
             segment_backend: wheat3dgs_segment3d::SegmentBackend::Cpu,
             init_without_points: wheat3dgs_splat::train::init::NoPointsInit::Stereo,
             eval_every: 0,
+            downscale: 1.0,
+            max_resolution: 0,
         }
     }
 }
@@ -81,6 +90,14 @@ impl PipelineConfig {
     /// The held-out rule `eval_every` asks for (`None`: the dataset's default).
     pub fn eval_split(&self) -> Option<wheat3dgs_core::geometry::EvalSplit> {
         (self.eval_every >= 2).then_some(wheat3dgs_core::geometry::EvalSplit::Every(self.eval_every))
+    }
+
+    /// The working resolution `downscale` and `max_resolution` ask for.
+    pub fn resolution(&self) -> Result<wheat3dgs_core::geometry::Resolution, String> {
+        wheat3dgs_core::geometry::Resolution::new(
+            self.downscale,
+            (self.max_resolution > 0).then_some(self.max_resolution),
+        )
     }
 
     /// Every problem of the table, key paths relative to it (`steps`, `perceive.yolo.iou`,
@@ -106,6 +123,18 @@ impl PipelineConfig {
             v.push(ConfigIssue::new(
                 "eval_every",
                 "expected 0 (the default rule) or an interval >= 2, found 1",
+            ));
+        }
+        if !(self.downscale.is_finite() && self.downscale >= 1.0) {
+            v.push(ConfigIssue::new(
+                "downscale",
+                format!("expected a factor >= 1 (1 = full resolution), found {}", self.downscale),
+            ));
+        }
+        if (1..16).contains(&self.max_resolution) {
+            v.push(ConfigIssue::new(
+                "max_resolution",
+                format!("expected 0 (no limit) or at least 16 pixels, found {}", self.max_resolution),
             ));
         }
         v.extend(self.traits.validate().into_iter().map(|i| i.under("traits")));

@@ -43,13 +43,13 @@ use serde::{Deserialize, Serialize};
 use time::OffsetDateTime;
 
 use crate::summary::{PlotSummary, Quality, SummaryError, SummaryInput};
+use wheat3dgs_core::geometry::Resolution;
 use wheat3dgs_core::store::atomic::{read_json, write_json};
 use wheat3dgs_core::store::coco::CocoFile;
 use wheat3dgs_core::store::dataset::Dataset;
 use wheat3dgs_core::store::heads::{read_heads_csv, write_heads_csv, HeadRecord};
-use wheat3dgs_core::store::masks::ViewMasks;
 use wheat3dgs_core::store::StoreError;
-use wheat3dgs_perceive::{detect_dataset_into, PerceiveConfig, PerceiveError};
+use wheat3dgs_perceive::{detect_into, PerceiveConfig, PerceiveError};
 use wheat3dgs_phenotype::{batch, rows as prow, HeadCloud, PhenotypeError, TraitParams};
 use wheat3dgs_segment3d::{SegmentError, SegmentParams, SegmentationReport};
 use wheat3dgs_splat::ply::load_ply;
@@ -159,8 +159,13 @@ pub struct ProcessOptions {
     /// Which views are held out of training (`None`: the dataset's default rule,
     /// `EvalSplit::default_for`).
     pub eval_split: Option<wheat3dgs_core::geometry::EvalSplit>,
+    /// The resolution every stage works at (`Dataset::with_resolution`); masks and results
+    /// are written at the cameras' own.
+    pub resolution: Resolution,
     pub train: TrainConfig,
     pub backend: BackendKind,
+    /// The Vulkan device of the `vulkan` backend (`--device`; default `auto`).
+    pub device: wheat3dgs_splat::vulkan::DeviceSelector,
     pub segment: SegmentParams,
     pub traits: TraitParams,
     /// Where each head's cloud comes from: its Gaussian centres or samples of its splats.
@@ -186,6 +191,7 @@ impl ProcessOptions {
             perceive: PerceiveConfig::default(),
             reuse_masks: false,
             eval_split: None,
+            resolution: Resolution::FULL,
             train: TrainConfig {
                 seed,
                 head_weight: DEFAULT_HEAD_WEIGHT,
@@ -193,6 +199,7 @@ impl ProcessOptions {
                 ..TrainConfig::for_steps(steps)
             },
             backend: BackendKind::Cpu,
+            device: wheat3dgs_splat::vulkan::DeviceSelector::Auto,
             segment,
             traits: TraitParams::default(),
             head_cloud: HeadCloud::default(),
@@ -220,6 +227,8 @@ impl ProcessOptions {
         o.head_cloud = p.head_cloud;
         o.reuse_masks = p.reuse_masks;
         o.eval_split = p.eval_split();
+        o.resolution =
+            p.resolution().map_err(|e| PipelineError::Options(format!("pipeline.downscale: {e}")))?;
         Ok(o)
     }
 
@@ -379,9 +388,9 @@ pub fn training_cameras(ds: &Dataset) -> Result<Vec<wheat3dgs_splat::camera::Spl
 /// The held-out instance masks of a result as one COCO file.
 pub const INSTANCE_MASKS_COCO: &str = "instance_masks.coco.json";
 
-/// The dataset at `root` with the held-out rule of `opts`.
+/// The dataset at `root` with the held-out rule and the working resolution of `opts`.
 fn open_dataset(root: &Path, opts: &ProcessOptions) -> Result<Dataset, PipelineError> {
-    let ds = Dataset::open(root).map_err(PipelineError::Dataset)?;
+    let ds = Dataset::open(root).map_err(PipelineError::Dataset)?.with_resolution(opts.resolution);
     Ok(match opts.eval_split {
         Some(split) => ds.with_eval_split(split),
         None => ds,
@@ -557,7 +566,13 @@ impl Run<'_> {
             rels.push(rel);
         }
         rels.extend(self.ds.model_files().iter().cloned());
-        Ok(lines(&self.digests(Root::Dataset, &rels).map_err(PipelineError::Dataset)?))
+        let mut v = lines(&self.digests(Root::Dataset, &rels).map_err(PipelineError::Dataset)?);
+        // The working resolution is an input of every stage that reads images or masks (absent
+        // at full resolution, so results made before it existed stay current).
+        if !self.opts.resolution.is_full() {
+            v.push(format!("resolution {:?}", self.opts.resolution));
+        }
+        Ok(v)
     }
 
     fn plot_line(&self) -> Result<String, PipelineError> {
@@ -615,7 +630,7 @@ impl Run<'_> {
         } else {
             // Detections belong to this result: the dataset is only read (two results of one
             // dataset never see each other's masks).
-            let report = detect_dataset_into(&self.ds.root, &self.out, &self.opts.perceive)?;
+            let report = detect_into(&self.ds, &self.out, &self.opts.perceive)?;
             write_json(self.out.join("detect.json"), &DetectRecord::Detected(report))?;
         }
         outs.push((Root::Result, "detect.json".to_string()));
@@ -657,12 +672,12 @@ impl Run<'_> {
         let reused = matches!(read_json(self.out.join("detect.json"))?, DetectRecord::Reused { .. });
         let cfg =
             TrainConfig { weight_masks: self.opts.train.weight_masks && !reused, ..self.opts.train.clone() };
-        let auto = wheat3dgs_splat::vulkan::DeviceSelector::Auto;
-        let m = train::train_dataset(self.ds.clone(), &dir, &cfg, self.opts.backend, &auto, |s| {
-            if s.step % every == 0 || s.step == steps {
-                tracing::info!(step = s.step, steps, loss = s.loss, gaussians = s.gaussians, "training");
-            }
-        })?;
+        let m =
+            train::train_dataset(self.ds.clone(), &dir, &cfg, self.opts.backend, &self.opts.device, |s| {
+                if s.step % every == 0 || s.step == steps {
+                    tracing::info!(step = s.step, steps, loss = s.loss, gaussians = s.gaussians, "training");
+                }
+            })?;
         tracing::info!(gaussians = m.gaussians, psnr = ?m.psnr, ssim = ?m.ssim, "trained");
         let mut outs = vec![
             (Root::Result, "train/gaussians.ply".to_string()),
@@ -676,7 +691,11 @@ impl Run<'_> {
 
     fn segment(&mut self) -> Result<Vec<(Root, String)>, PipelineError> {
         let ply = load_ply(self.out.join("train/gaussians.ply")).map_err(SegmentError::from)?;
-        let seg = wheat3dgs_segment3d::segment(&self.ds, &ply.gaussians, &self.opts.segment)?;
+        let mut seg = wheat3dgs_segment3d::segment(&self.ds, &ply.gaussians, &self.opts.segment)?;
+        // Instance masks are files at the cameras' own resolution.
+        for m in &mut seg.held_out {
+            *m = self.ds.masks_to_native(m).map_err(PipelineError::Dataset)?;
+        }
         // Held-out instance masks of an earlier run that this one would not rewrite.
         for rel in manifest::files_in(&self.out, "instance_masks", "json")? {
             let p = self.out.join(&rel);
@@ -685,12 +704,8 @@ impl Run<'_> {
         seg.write_outputs(&self.out, &ply.gaussians)?;
         tracing::info!(heads = seg.heads.len(), "segmented");
         // The held-out instance masks as one COCO file too.
-        let mut held = Vec::new();
-        for rel in manifest::files_in(&self.out, "instance_masks", "json")? {
-            held.push(ViewMasks::read(self.out.join(&rel)).map_err(PipelineError::Dataset)?);
-        }
         let ds = &self.ds;
-        CocoFile::from_views(&held, |v| wheat3dgs_perceive::image_file_name(ds, v))
+        CocoFile::from_views(&seg.held_out, |v| wheat3dgs_perceive::image_file_name(ds, v))
             .write(self.out.join(INSTANCE_MASKS_COCO))
             .map_err(PipelineError::Dataset)?;
         let mut outs = vec![

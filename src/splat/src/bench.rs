@@ -224,12 +224,12 @@ impl std::fmt::Display for BenchReport {
             for r in &scene {
                 writeln!(
                     f,
-                    "{w}x{h} {n} Gaussians, {}: {:.1} ms/step = {:.2} steps/s, peak backend memory {}, loss {:.4}",
+                    "{w}x{h} {n} Gaussians, {}: {:.1} ms/step = {:.2} steps/s, peak backend memory {}, loss {}",
                     r.backend,
                     r.ms_per_step,
                     r.steps_per_s,
                     crate::train::memory::human_bytes(r.peak_backend_bytes),
-                    r.final_loss
+                    wheat3dgs_core::text::significant(f64::from(r.final_loss), 4)
                 )?;
                 if !r.stages_ms.is_empty() {
                     let st: Vec<String> = r.stages_ms.iter().map(|(l, t)| format!("{l} {t:.1}")).collect();

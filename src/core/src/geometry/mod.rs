@@ -229,6 +229,70 @@ impl std::fmt::Display for EvalSplit {
     }
 }
 
+/// The resolution a dataset is worked at: its images scaled once when read, its cameras with
+/// them, and masks mapped between that and the cameras' own (full) resolution.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Resolution {
+    /// Every side divided by this factor (1 = full resolution).
+    pub downscale: f64,
+    /// Longest side at most this many pixels (`None`: no limit); a view is scaled by whichever
+    /// of the two shrinks it more.
+    pub max_side: Option<u32>,
+}
+
+impl Default for Resolution {
+    fn default() -> Self {
+        Resolution::FULL
+    }
+}
+
+impl Resolution {
+    /// The cameras' own resolution.
+    pub const FULL: Resolution = Resolution { downscale: 1.0, max_side: None };
+
+    /// Checks the factor (finite, at least 1) and the limit (at least 16 pixels).
+    pub fn new(downscale: f64, max_side: Option<u32>) -> Result<Resolution, String> {
+        if !(downscale.is_finite() && downscale >= 1.0) {
+            return Err(format!("the downscale factor must be a number >= 1, found {downscale}"));
+        }
+        if let Some(m) = max_side {
+            if m < 16 {
+                return Err(format!("the maximum resolution must be at least 16 pixels, found {m}"));
+            }
+        }
+        Ok(Resolution { downscale, max_side })
+    }
+
+    /// Whether this leaves every image at its own size.
+    pub fn is_full(&self) -> bool {
+        self.downscale == 1.0 && self.max_side.is_none()
+    }
+
+    /// The working size of an image of `width x height`: both sides divided by the larger of
+    /// `downscale` and longest side / `max_side`, rounded, at least 1; never enlarged.
+    pub fn working_size(&self, width: u32, height: u32) -> (u32, u32) {
+        let longest = width.max(height).max(1) as f64;
+        let f = self.max_side.map_or(1.0, |m| longest / m as f64).max(self.downscale).max(1.0);
+        if f == 1.0 {
+            return (width, height);
+        }
+        let side = |n: u32| ((n as f64 / f).round() as u32).clamp(1, n.max(1));
+        (side(width), side(height))
+    }
+}
+
+impl std::fmt::Display for Resolution {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let d = self.downscale;
+        match (d == 1.0, self.max_side) {
+            (true, None) => write!(f, "full resolution"),
+            (false, None) => write!(f, "downscaled {d}x"),
+            (true, Some(m)) => write!(f, "at most {m} px"),
+            (false, Some(m)) => write!(f, "downscaled {d}x, at most {m} px"),
+        }
+    }
+}
+
 /// World-to-rig pose of the rig head at `position` (the rig convention of DESIGN.md §3: rig axes
 /// parallel to the plot frame, origin at the head). A view's world-to-camera pose is its
 /// camera-in-rig pose composed with this; the capture path and the simulator both use it.
@@ -255,6 +319,28 @@ pub fn parse_view_name(name: &str) -> Option<(u32, u32)> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn working_sizes_follow_the_stronger_of_factor_and_limit() {
+        let r = |d, m| Resolution::new(d, m).unwrap();
+        for (res, (w, h), want) in [
+            (Resolution::FULL, (3912, 2960), (3912, 2960)),
+            (r(4.0, None), (3912, 2960), (978, 740)),
+            (r(1.0, Some(1600)), (3912, 2960), (1600, 1211)),
+            (r(4.0, Some(1600)), (3912, 2960), (978, 740)),
+            (r(2.0, Some(500)), (3912, 2960), (500, 378)),
+            // Never enlarged; a small image stays as it is.
+            (r(1.0, Some(1600)), (320, 240), (320, 240)),
+            (r(1000.0, None), (320, 240), (1, 1)),
+        ] {
+            assert_eq!(res.working_size(w, h), want, "{res}");
+        }
+        assert!(Resolution::new(0.5, None).is_err());
+        assert!(Resolution::new(f64::NAN, None).is_err());
+        assert!(Resolution::new(1.0, Some(8)).is_err());
+        assert_eq!(r(2.0, Some(800)).to_string(), "downscaled 2x, at most 800 px");
+        assert!(Resolution::FULL.is_full() && !r(1.5, None).is_full());
+    }
 
     #[test]
     fn look_at_puts_target_on_optical_axis() {

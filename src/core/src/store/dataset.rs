@@ -46,7 +46,7 @@ use crate::geometry::colmap::{read_model, ColmapModel, Point3D};
 /// Where the detector's recall-oriented instances go ([`Dataset::weight_masks`]).
 pub const WEIGHT_MASKS_DIR: &str = "masks/weight";
 use crate::geometry::nerfstudio::write_transforms;
-use crate::geometry::{EvalSplit, View};
+use crate::geometry::{EvalSplit, Intrinsics, Resolution, View};
 
 /// Checks that `name` can be a file stem inside a dataset folder.
 fn check_view_name(root: &Path, name: &str) -> Result<()> {
@@ -206,6 +206,10 @@ pub struct Dataset {
     val_file: Option<Vec<bool>>,
     /// The files the cameras and points were read from, relative to the root.
     model_files: Vec<String>,
+    /// The resolution the dataset is worked at, and each view's camera at its own (full)
+    /// resolution, in `views` order; `views` hold the working cameras.
+    resolution: Resolution,
+    native: Vec<Intrinsics>,
 }
 
 impl Dataset {
@@ -268,7 +272,73 @@ impl Dataset {
             held_out,
             val_file,
             model_files,
+            resolution: Resolution::FULL,
+            native: Vec::new(),
+        }
+        .with_native_cameras())
+    }
+
+    fn with_native_cameras(mut self) -> Dataset {
+        self.native = self.views.iter().map(|v| v.intrinsics).collect();
+        self
+    }
+
+    /// The same dataset worked at `res`: each view's camera (in `views`) at the working size of
+    /// [`Resolution::working_size`], its image scaled to that size once when read
+    /// ([`load_image`](Self::load_image)), and every mask read ([`masks`](Self::masks),
+    /// [`weight_masks`](Self::weight_masks), [`gt_masks`](Self::gt_masks)) mapped to it. Files
+    /// stay at the cameras' own resolution: map masks back with
+    /// [`masks_to_native`](Self::masks_to_native) before writing them.
+    pub fn with_resolution(mut self, res: Resolution) -> Dataset {
+        for (v, k) in self.views.iter_mut().zip(&self.native) {
+            let (w, h) = res.working_size(k.width, k.height);
+            v.intrinsics = if (w, h) == (k.width, k.height) { *k } else { k.scaled(w, h) };
+        }
+        self.resolution = res;
+        self
+    }
+
+    /// The resolution the dataset is worked at ([`with_resolution`](Self::with_resolution)).
+    pub fn resolution(&self) -> Resolution {
+        self.resolution
+    }
+
+    /// The camera of `view` at its own (full) resolution; `views` hold the working ones.
+    pub fn native_intrinsics(&self, view: &str) -> Option<Intrinsics> {
+        self.views.iter().position(|v| v.name == view).map(|i| self.native[i])
+    }
+
+    /// Whether any view is worked below its own resolution.
+    pub fn is_scaled(&self) -> bool {
+        self.views
+            .iter()
+            .zip(&self.native)
+            .any(|(v, k)| (v.intrinsics.width, v.intrinsics.height) != (k.width, k.height))
+    }
+
+    /// `masks` (of the working or the full size) at the view's own resolution, as files hold them.
+    pub fn masks_to_native(&self, masks: &ViewMasks) -> Result<ViewMasks> {
+        let k = self.native_intrinsics(&masks.view).ok_or_else(|| self.no_view(&masks.view))?;
+        self.resample(masks, k)
+    }
+
+    /// `masks` (of the working or the full size) at the view's working resolution.
+    pub fn masks_to_working(&self, masks: &ViewMasks) -> Result<ViewMasks> {
+        let k = self.view_or_err(&masks.view)?.intrinsics;
+        self.resample(masks, k)
+    }
+
+    fn resample(&self, masks: &ViewMasks, k: Intrinsics) -> Result<ViewMasks> {
+        if (masks.width, masks.height) == (k.width, k.height) {
+            return Ok(masks.clone());
+        }
+        masks.resampled(k.width, k.height).map_err(|e| {
+            StoreError::invalid(&self.root, format!("masks of view {} cannot be resampled: {e}", masks.view))
         })
+    }
+
+    fn no_view(&self, name: &str) -> StoreError {
+        StoreError::invalid(&self.root, format!("the dataset has no view named {name:?}"))
     }
 
     /// The same dataset with its instance masks (`masks/<view>.json`, `masks/weight/`) read
@@ -372,7 +442,10 @@ impl Dataset {
             held_out,
             val_file: has_val.then_some(val),
             model_files,
-        })
+            resolution: Resolution::FULL,
+            native: Vec::new(),
+        }
+        .with_native_cameras())
     }
 
     /// The files the cameras (and points) were read from, relative to the root: `sparse/0/*`
@@ -407,8 +480,13 @@ impl Dataset {
     }
 
     fn view_or_err(&self, name: &str) -> Result<&View> {
-        self.view(name)
-            .ok_or_else(|| StoreError::invalid(&self.root, format!("the dataset has no view named {name:?}")))
+        self.view(name).ok_or_else(|| self.no_view(name))
+    }
+
+    /// The working and the native camera of `view`.
+    fn cameras(&self, view: &str) -> Result<(Intrinsics, Intrinsics)> {
+        let i = self.views.iter().position(|v| v.name == view).ok_or_else(|| self.no_view(view))?;
+        Ok((self.views[i].intrinsics, self.native[i]))
     }
 
     /// Path of the image of view `view` (`images/<NAME>`; `images/<view>.png` for a name the
@@ -420,12 +498,13 @@ impl Dataset {
         }
     }
 
-    /// Loads the image of `view` as 8-bit RGB; its size must match the view's camera.
+    /// Loads the image of `view` as 8-bit RGB; its size must match the view's camera. Below
+    /// full resolution ([`with_resolution`](Self::with_resolution)) it is scaled to the
+    /// working camera's size (triangle filter, widened with the factor: area-averaging).
     pub fn load_image(&self, view: &str) -> Result<RgbImage> {
-        let v = self.view_or_err(view)?;
+        let (work, k) = self.cameras(view)?;
         let path = self.image_path(view);
         let img = decode_image(&path)?;
-        let k = &v.intrinsics;
         if img.dimensions() != (k.width, k.height) {
             return Err(StoreError::invalid(
                 &path,
@@ -438,12 +517,21 @@ impl Dataset {
                 ),
             ));
         }
+        if (work.width, work.height) != (k.width, k.height) {
+            return Ok(image::imageops::resize(
+                &img,
+                work.width,
+                work.height,
+                image::imageops::FilterType::Triangle,
+            ));
+        }
         Ok(img)
     }
 
-    /// Reads `<dir>/<view>.json`, checking it belongs to `view` and has its size.
+    /// Reads `<dir>/<view>.json`, checking it belongs to `view` and has its camera's own size;
+    /// returns it at the working size.
     fn read_view_masks(&self, base: &Path, dir: &str, view: &str) -> Result<Option<ViewMasks>> {
-        let v = self.view_or_err(view)?;
+        let (work, k) = self.cameras(view)?;
         let path = base.join(dir).join(format!("{view}.json"));
         if !path.exists() {
             return Ok(None);
@@ -455,7 +543,6 @@ impl Dataset {
                 format!("holds masks of view {:?}, expected {view:?}", m.view),
             ));
         }
-        let k = &v.intrinsics;
         if (m.width, m.height) != (k.width, k.height) {
             return Err(StoreError::invalid(
                 &path,
@@ -465,7 +552,7 @@ impl Dataset {
                 ),
             ));
         }
-        Ok(Some(m))
+        self.resample(&m, work).map(Some)
     }
 
     /// Instance masks of `view`: `masks/<view>.json`, else the release layout's PNG masks
@@ -477,7 +564,7 @@ impl Dataset {
         let Some(files) = self.release_masks.get(view) else {
             return Ok(None);
         };
-        let k = self.view_or_err(view)?.intrinsics;
+        let (work, k) = self.cameras(view)?;
         let mut instances = Vec::with_capacity(files.len());
         for (nnn, path) in files {
             let img = image::ImageReader::open(path)
@@ -502,7 +589,8 @@ impl Dataset {
             let rle = Rle::from_fn(k.width, k.height, |x, y| img.get_pixel(x, y)[0] > 0);
             instances.push(Instance::from_rle(nnn + 1, rle, 1.0));
         }
-        Ok(Some(ViewMasks { view: view.to_string(), width: k.width, height: k.height, instances }))
+        let m = ViewMasks { view: view.to_string(), width: k.width, height: k.height, instances };
+        self.resample(&m, work).map(Some)
     }
 
     /// The detector's recall-oriented instances of `view` (`masks/weight/<view>.json`, written
@@ -658,6 +746,49 @@ mod tests {
             n_points: 100,
             n_views: 3,
         }]
+    }
+
+    #[test]
+    fn a_dataset_worked_at_half_resolution_scales_cameras_images_and_masks_once_when_read() {
+        let dir = tempfile::tempdir().unwrap();
+        write_dataset(dir.path());
+        let full = Dataset::open(dir.path()).unwrap();
+        let half = full.clone().with_resolution(Resolution::new(2.0, None).unwrap());
+        assert!(half.is_scaled() && !full.is_scaled());
+        let (v, k) = (half.views[0].clone(), full.views[0].intrinsics);
+        assert_eq!((v.intrinsics.width, v.intrinsics.height), (W / 2, H / 2));
+        assert_eq!(v.intrinsics.fx, k.fx / 2.0);
+        assert_eq!(v.intrinsics.cx, k.cx / 2.0);
+        assert_eq!(half.native_intrinsics(&v.name), Some(k));
+        // The image: each pixel the mean of its 2x2 block (a triangle filter widened by 2).
+        let img = half.load_image(&v.name).unwrap();
+        assert_eq!(img.dimensions(), (W / 2, H / 2));
+        let src = full.load_image(&v.name).unwrap();
+        let mean = |x: u32, y: u32, c: usize| {
+            (0..4).map(|i| f64::from(src.get_pixel(2 * x + i % 2, 2 * y + i / 2)[c])).sum::<f64>() / 4.0
+        };
+        for (x, y) in [(1, 1), (2, 1)] {
+            for c in 0..3 {
+                let got = f64::from(img.get_pixel(x, y)[c]);
+                assert!(
+                    (got - mean(x, y, c)).abs() <= 16.0,
+                    "({x}, {y}) channel {c}: {got} vs {}",
+                    mean(x, y, c)
+                );
+            }
+        }
+        // Masks are read at the working size and go back to the file's own size.
+        let m = half.masks(&v.name).unwrap().unwrap();
+        assert_eq!((m.width, m.height), (W / 2, H / 2));
+        let back = half.masks_to_native(&m).unwrap();
+        assert_eq!((back.width, back.height), (W, H));
+        let gt = half.gt_masks(&v.name).unwrap().unwrap();
+        assert_eq!((gt.width, gt.height), (W / 2, H / 2));
+        assert_eq!(half.masks_to_working(&back).unwrap(), m, "working -> native -> working is stable");
+        // Back at full resolution nothing is scaled.
+        let again = half.with_resolution(Resolution::FULL);
+        assert_eq!(again.views[0].intrinsics, k);
+        assert_eq!(again.load_image(&v.name).unwrap(), src);
     }
 
     /// Writes a complete synthetic dataset into `root`.

@@ -118,6 +118,73 @@ impl Rle {
         b.finish(width, height)
     }
 
+    /// The same mask at `width x height` pixels (another resolution of the same camera).
+    /// Shrinking, a pixel is set when at least half of the source pixels its footprint covers
+    /// are (area majority, so a mask keeps its area and outline); enlarging, the mask is
+    /// interpolated bilinearly at each pixel's centre and thresholded at 1/2 (smooth outlines);
+    /// along an axis that does not shrink while the other does, a pixel takes the source pixel
+    /// under its centre. Run-length decoded once; `O(source + target)` pixels.
+    pub fn resampled(&self, width: u32, height: u32) -> Result<Rle, MaskError> {
+        let (sw, sh) = (self.width() as usize, self.height() as usize);
+        if (width as usize, height as usize) == (sw, sh) {
+            return Ok(self.clone());
+        }
+        let src = self.decode()?;
+        let (tw, th) = (width as usize, height as usize);
+        if sw == 0 || sh == 0 || tw == 0 || th == 0 {
+            return Ok(Rle::from_fn(width, height, |_, _| false));
+        }
+        if tw >= sw && th >= sh {
+            // Enlarging: the mask as a 0/1 field, bilinearly interpolated at each target pixel's
+            // centre and thresholded at 1/2, so outlines are smooth rather than blocky.
+            let at = |x: isize, y: isize| -> f32 {
+                let (x, y) = (x.clamp(0, sw as isize - 1) as usize, y.clamp(0, sh as isize - 1) as usize);
+                f32::from(u8::from(src[y * sw + x]))
+            };
+            let coord = |i: u32, n: usize, m: usize| -> (isize, f32) {
+                let c = (i as f32 + 0.5) * n as f32 / m as f32 - 0.5;
+                let f = c.floor();
+                (f as isize, c - f)
+            };
+            return Ok(Rle::from_fn(width, height, |x, y| {
+                let ((x0, fx), (y0, fy)) = (coord(x, sw, tw), coord(y, sh, th));
+                let top = at(x0, y0) * (1.0 - fx) + at(x0 + 1, y0) * fx;
+                let bottom = at(x0, y0 + 1) * (1.0 - fx) + at(x0 + 1, y0 + 1) * fx;
+                top * (1.0 - fy) + bottom * fy >= 0.5
+            }));
+        }
+        // Source index range [lo, hi) of target cell i along an axis of n -> m cells: the
+        // footprint when shrinking, the one pixel under the centre otherwise.
+        let span = |i: usize, n: usize, m: usize| -> (usize, usize) {
+            if m < n {
+                let lo = i * n / m;
+                let hi = ((i + 1) * n).div_ceil(m).min(n);
+                (lo, hi.max(lo + 1))
+            } else {
+                let c = ((2 * i + 1) * n / (2 * m)).min(n - 1);
+                (c, c + 1)
+            }
+        };
+        // Summed-area table of the source bitmap, (sw + 1) x (sh + 1).
+        let stride = sw + 1;
+        let mut sat = vec![0u32; stride * (sh + 1)];
+        for y in 0..sh {
+            let mut row = 0u32;
+            for x in 0..sw {
+                row += u32::from(src[y * sw + x]);
+                sat[(y + 1) * stride + x + 1] = sat[y * stride + x + 1] + row;
+            }
+        }
+        let xs: Vec<(usize, usize)> = (0..tw).map(|i| span(i, sw, tw)).collect();
+        let ys: Vec<(usize, usize)> = (0..th).map(|i| span(i, sh, th)).collect();
+        Ok(Rle::from_fn(width, height, |x, y| {
+            let ((x0, x1), (y0, y1)) = (xs[x as usize], ys[y as usize]);
+            let ones =
+                sat[y1 * stride + x1] + sat[y0 * stride + x0] - sat[y0 * stride + x1] - sat[y1 * stride + x0];
+            2 * ones as usize >= (x1 - x0) * (y1 - y0)
+        }))
+    }
+
     /// Encodes a row-major bitmap of `width x height` pixels.
     pub fn encode(width: u32, height: u32, mask: &[bool]) -> Result<Rle, MaskError> {
         if mask.len() as u64 != u64::from(width) * u64::from(height) {
@@ -377,6 +444,21 @@ impl ViewMasks {
         ViewMasks { view: view.into(), width, height, instances }
     }
 
+    /// The same masks at `width x height` pixels ([`Rle::resampled`]); bbox and area follow
+    /// the resampled masks, ids, scores and visibility stay. An instance that vanishes at the
+    /// smaller size is kept, empty, so that ids still correspond.
+    pub fn resampled(&self, width: u32, height: u32) -> Result<ViewMasks, MaskError> {
+        let mut instances = Vec::with_capacity(self.instances.len());
+        for inst in &self.instances {
+            let seg = inst.segmentation.resampled(width, height)?;
+            instances.push(Instance {
+                visibility: inst.visibility,
+                ..Instance::from_rle(inst.id, seg, inst.score)
+            });
+        }
+        Ok(ViewMasks { view: self.view.clone(), width, height, instances })
+    }
+
     /// Checks that every instance is a valid mask of this view's size, with a consistent area and
     /// a unique id; `Err` says which instance is wrong.
     pub fn validate(&self) -> Result<(), String> {
@@ -420,6 +502,52 @@ impl ViewMasks {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn resampling_keeps_area_and_outline() {
+        // A disc of radius 30 in 200 x 120: halved, its area is a quarter (to the pixel ring),
+        // and enlarging back gives nearly the same disc.
+        let disc =
+            Rle::from_fn(200, 120, |x, y| (x as f64 - 80.5).powi(2) + (y as f64 - 60.5).powi(2) < 900.0);
+        let half = disc.resampled(100, 60).unwrap();
+        assert_eq!(half.size, [60, 100]);
+        let ratio = half.area() as f64 * 4.0 / disc.area() as f64;
+        assert!((ratio - 1.0).abs() < 0.04, "area ratio {ratio}");
+        let back = half.resampled(200, 120).unwrap();
+        assert!(back.iou(&disc).unwrap() > 0.95, "iou {}", back.iou(&disc).unwrap());
+        // Exact cases: 2x2 blocks shrink to one pixel when at least 2 of 4 are set.
+        let m = Rle::encode(4, 2, &[true, true, true, false, false, false, false, false]).unwrap();
+        assert_eq!(m.resampled(2, 1).unwrap().decode().unwrap(), vec![true, false]);
+        // Enlarging interpolates: the edge between two pixels stays midway, and a lone pixel
+        // becomes a rounded blob, not a square.
+        let up = Rle::encode(2, 1, &[false, true]).unwrap().resampled(6, 3).unwrap().decode().unwrap();
+        assert_eq!(up, (0..18).map(|i| i % 6 >= 3).collect::<Vec<_>>());
+        let mut dot = vec![false; 25];
+        dot[12] = true;
+        let blob = Rle::encode(5, 5, &dot).unwrap().resampled(20, 20).unwrap();
+        let b = blob.decode().unwrap();
+        assert!(b[10 * 20 + 10] && !b[8 * 20 + 8] && b[8 * 20 + 10], "corners cut, sides kept");
+        assert!((9..=16).contains(&blob.area()), "area {}", blob.area());
+        // The same size is the same mask; a non-integer factor stays within the footprint.
+        assert_eq!(disc.resampled(200, 120).unwrap(), disc);
+        let odd = disc.resampled(77, 51).unwrap();
+        let r = odd.area() as f64 / disc.area() as f64 / (77.0 * 51.0 / (200.0 * 120.0));
+        assert!((r - 1.0).abs() < 0.06, "area ratio {r}");
+    }
+
+    #[test]
+    fn resampled_view_masks_keep_ids_scores_and_visibility() {
+        let mut vm = ViewMasks::from_labels("v", 8, 4, &[[0, 1, 1, 0, 0, 2, 0, 0]; 4].concat());
+        vm.instances[0].visibility = Some(0.5);
+        vm.instances[1].score = 0.3;
+        let half = vm.resampled(4, 2).unwrap();
+        half.validate().unwrap();
+        assert_eq!(half.instances.iter().map(|i| i.id).collect::<Vec<_>>(), vec![1, 2]);
+        assert_eq!(half.instances[0].visibility, Some(0.5));
+        assert_eq!(half.instances[1].score, 0.3);
+        assert_eq!(half.instances[0].bbox, [0.0, 0.0, 2.0, 2.0]);
+        assert_eq!(half.instances[1].area, 2, "column 5 of 8 covers half of target column 2");
+    }
 
     /// 3 rows x 4 columns, row-major:
     /// ```text

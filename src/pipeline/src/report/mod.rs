@@ -99,26 +99,14 @@ table{border-collapse:collapse;margin:0.5em 0 1.5em}td,th{border:1px solid #ccc;
 th{background:#f3f3f3}td:first-child,th:first-child{text-align:left}img{max-width:100%;border:1px solid #ddd}\
 .warn{color:#a40}";
 
-/// `x` to `digits` significant digits (`0.0123`, `12.3`, `1230`); scientific (`1.23e7`) when
-/// that would need more than 6 digits before or 4 zeros after the decimal point; `–` when not
+/// `x` to `digits` significant digits ([`wheat3dgs_core::text::significant`]); `–` when not
 /// finite.
 pub fn format_sig(x: f64, digits: usize) -> String {
-    if !x.is_finite() {
-        return "–".to_string();
+    if x.is_finite() {
+        wheat3dgs_core::text::significant(x, digits)
+    } else {
+        "–".to_string()
     }
-    if x == 0.0 {
-        return "0".to_string();
-    }
-    let digits = digits.max(1);
-    // Round through the scientific form so the exponent is the rounded value's (0.09996 → 0.100).
-    let sci = format!("{:.*e}", digits - 1, x);
-    let exp: i32 = sci.rsplit('e').next().and_then(|e| e.parse().ok()).unwrap_or(0);
-    let rounded: f64 = sci.parse().unwrap_or(x);
-    if !(-4..6).contains(&exp) {
-        return sci;
-    }
-    let decimals = usize::try_from(digits as i32 - 1 - exp).unwrap_or(0);
-    format!("{rounded:.decimals$}")
 }
 
 /// A p-value as a breeder reads it: `p < 0.001` below 0.001, else `p = ` and 3 significant
@@ -422,7 +410,8 @@ pub fn write_result_report_in(ds: &Dataset, out: &Path, tz: &TimeZone) -> Result
         let render = image::open(&render_path)
             .map_err(|err| StoreError::Image { path: render_path.clone(), err })?
             .into_rgb8();
-        let inst = ViewMasks::read(&masks_path)?;
+        // Files hold full-resolution masks; the render is at the working resolution.
+        let inst = ds.masks_to_working(&ViewMasks::read(&masks_path)?)?;
         let photo = ds.load_image(&v.name).ok();
         let gtm = ds.gt_masks(&v.name)?;
         let name = format!("report-heldout-{}.png", v.name);
@@ -731,6 +720,7 @@ mod tests {
             ssim: None,
             held_out: vec![],
             eval_split: String::new(),
+            resolution: Default::default(),
             train_views: 1,
             gaussians: 100,
             initial_gaussians: 100,

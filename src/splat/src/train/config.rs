@@ -186,6 +186,23 @@ impl TrainConfig {
         c
     }
 
+    /// This configuration for a run of `steps` steps: the schedules of
+    /// [`for_steps`](Self::for_steps)`(steps)` (densification window and interval, opacity-reset,
+    /// SH-degree and position-decay lengths), every other setting kept (seed, budget, loss
+    /// weighting, initialisation, caches, learning rates).
+    pub fn with_steps(&self, steps: u64) -> Self {
+        let fresh = Self::for_steps(steps);
+        let mut c = self.clone();
+        c.steps = steps;
+        c.position_lr_steps = fresh.position_lr_steps;
+        c.sh_degree_interval = fresh.sh_degree_interval;
+        c.densify.from_step = fresh.densify.from_step;
+        c.densify.until_step = fresh.densify.until_step;
+        c.densify.interval = fresh.densify.interval;
+        c.densify.opacity_reset_interval = fresh.densify.opacity_reset_interval;
+        c
+    }
+
     /// Multiplies the phase lengths of the schedules by `factor` (rounded, at least 1):
     /// densification start and end, opacity reset interval, SH degree interval and the
     /// position learning-rate decay; not the densification interval (module docs).
@@ -302,6 +319,29 @@ impl TrainConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn with_steps_changes_the_schedule_and_nothing_else() {
+        let mut c = TrainConfig::for_steps(7000);
+        c.head_weight = 3.0;
+        c.seed = 9;
+        c.max_gaussians = Some(50_000);
+        c.densify.grad_threshold = 3e-4;
+        let short = c.with_steps(500);
+        let want = TrainConfig::for_steps(500);
+        assert_eq!(short.steps, 500);
+        assert_eq!(
+            (short.densify.from_step, short.densify.until_step, short.densify.opacity_reset_interval),
+            (want.densify.from_step, want.densify.until_step, want.densify.opacity_reset_interval)
+        );
+        assert_eq!(
+            (short.sh_degree_interval, short.position_lr_steps),
+            (want.sh_degree_interval, want.position_lr_steps)
+        );
+        assert_eq!((short.head_weight, short.seed, short.max_gaussians), (3.0, 9, Some(50_000)));
+        assert_eq!(short.densify.grad_threshold, 3e-4);
+        assert_eq!(c.with_steps(7000), c, "the same step count is the same config");
+    }
 
     #[test]
     fn reference_values() {

@@ -559,6 +559,57 @@ pub struct CacheReport {
     pub misses: u64,
 }
 
+/// The resolution a model was trained at (`metrics.json`'s `resolution`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ResolutionReport {
+    /// The rule in words: `full resolution`, `downscaled 4x`, `at most 1600 px`.
+    pub rule: String,
+    pub downscale: f64,
+    pub max_resolution: Option<u32>,
+    /// The first view's image at the camera's own and at the working resolution, `[w, h]`.
+    pub native: [u32; 2],
+    pub working: [u32; 2],
+    /// Working / native width of the first view: the factor its camera was scaled by.
+    pub scale: f64,
+}
+
+impl Default for ResolutionReport {
+    fn default() -> Self {
+        let full = wheat3dgs_core::geometry::Resolution::FULL;
+        ResolutionReport {
+            rule: full.to_string(),
+            downscale: full.downscale,
+            max_resolution: None,
+            native: [0, 0],
+            working: [0, 0],
+            scale: 1.0,
+        }
+    }
+}
+
+impl ResolutionReport {
+    /// The resolution `ds` is worked at.
+    pub fn of(ds: &Dataset) -> ResolutionReport {
+        let r = ds.resolution();
+        let (native, working) = match ds.views.first() {
+            Some(v) => {
+                let n = ds.native_intrinsics(&v.name).unwrap_or(v.intrinsics);
+                ([n.width, n.height], [v.intrinsics.width, v.intrinsics.height])
+            }
+            None => ([0, 0], [0, 0]),
+        };
+        let scale = if native[0] > 0 { f64::from(working[0]) / f64::from(native[0]) } else { 1.0 };
+        ResolutionReport {
+            rule: r.to_string(),
+            downscale: r.downscale,
+            max_resolution: r.max_side,
+            native,
+            working,
+            scale,
+        }
+    }
+}
+
 /// Contents of `metrics.json`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TrainMetrics {
@@ -574,6 +625,9 @@ pub struct TrainMetrics {
     /// The rule that chose the held-out views (`EvalSplit`'s text).
     #[serde(default)]
     pub eval_split: String,
+    /// The resolution trained at (renders and PSNR are at it; full when absent).
+    #[serde(default)]
+    pub resolution: ResolutionReport,
     pub train_views: usize,
     pub gaussians: usize,
     pub initial_gaussians: usize,
@@ -747,6 +801,7 @@ pub fn train_and_write<B: Backend>(
         ssim: mean(|q| q.ssim),
         held_out: evals.iter().map(|(q, _)| q.clone()).collect(),
         eval_split: trainer.dataset().eval_split().to_string(),
+        resolution: ResolutionReport::of(trainer.dataset()),
         train_views: trainer.train_views().len(),
         gaussians: n,
         initial_gaussians: initial,

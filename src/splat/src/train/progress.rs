@@ -50,8 +50,8 @@ impl TrainProgress {
         let dt = self.start.elapsed().as_secs_f64();
         let rate = if dt > 0.0 { (info.step - self.first_step) as f64 / dt } else { 0.0 };
         let msg = format!(
-            "loss {:.4} | {:.2} steps/s | {} Gaussians | {}",
-            info.loss,
+            "loss {} | {:.2} steps/s | {} Gaussians | {}",
+            wheat3dgs_core::text::significant(f64::from(info.loss), 4),
             rate,
             info.gaussians,
             self.rss.map_or_else(|| "memory ?".to_string(), human_bytes)
