@@ -323,10 +323,27 @@ impl Publisher {
     }
 
     /// Publishes an event (not retained, best effort: dropped while the broker is unreachable
-    /// or when 256 requests are already queued).
+    /// or when 256 requests are already queued). An event of a recorded kind
+    /// ([`kinds::RECORDED`]) is never dropped: it goes to the outbox, and when the queue is
+    /// full a task waits for room (ordering among such events is then not kept).
     pub fn publish_event(&self, event: EventPayload) -> Result<()> {
         match self.requests.try_send(Request::Event(event)) {
             Ok(()) => Ok(()),
+            Err(mpsc::error::TrySendError::Full(Request::Event(event)))
+                if kinds::is_recorded(&event.kind) =>
+            {
+                let tx = self.requests.clone();
+                match tokio::runtime::Handle::try_current() {
+                    Ok(rt) => {
+                        rt.spawn(async move {
+                            let _ = tx.send(Request::Event(event)).await;
+                        });
+                        Ok(())
+                    }
+                    // Outside a runtime (a blocking thread of the daemon's): wait here.
+                    Err(_) => tx.blocking_send(Request::Event(event)).map_err(|_| PublishError::Stopped),
+                }
+            }
             Err(mpsc::error::TrySendError::Full(_)) => {
                 tracing::warn!("MQTT request queue full: event dropped");
                 Ok(())
@@ -1044,6 +1061,53 @@ mod tests {
         w.on_event(connack());
         assert_eq!(w.sent.iter().filter(|t| matches!(t, Tag::Row { .. })).count(), 2, "{:?}", w.sent);
         assert_eq!(w.outbox.get(1).unwrap().unwrap().attempts, 2, "a is sent a second time");
+    }
+
+    /// A handle whose task is not running: requests wait in its queue for the test to read.
+    fn stalled_publisher() -> (Publisher, mpsc::Receiver<Request>) {
+        let (requests, rx) = mpsc::channel(4);
+        let (state, _) = watch::channel(None);
+        let (stats, _) = watch::channel(None);
+        let (_, link) = watch::channel(Link::default());
+        let topics = opts().topics;
+        (Publisher { requests, state, stats, link, topics, task: None }, rx)
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 1)]
+    async fn recorded_events_wait_for_a_full_queue_and_best_effort_ones_are_dropped() {
+        let (p, mut rx) = stalled_publisher();
+        for i in 0..4 {
+            p.publish_event(EventPayload::new("retry", Severity::Info, format!("filler {i}"))).unwrap();
+        }
+        // The queue is full: a best-effort event is dropped, a recorded one waits.
+        p.publish_event(EventPayload::new("retry", Severity::Info, "dropped")).unwrap();
+        p.publish_event(EventPayload::new("disk_low", Severity::Warning, "kept")).unwrap();
+        let mut seen = Vec::new();
+        while let Ok(Some(r)) = tokio::time::timeout(Duration::from_secs(5), rx.recv()).await {
+            if let Request::Event(e) = r {
+                seen.push(e.message);
+            }
+            if seen.len() == 5 {
+                break;
+            }
+        }
+        assert_eq!(seen, ["filler 0", "filler 1", "filler 2", "filler 3", "kept"]);
+        // From a thread outside the runtime it blocks until there is room instead.
+        let (p, mut rx) = stalled_publisher();
+        for i in 0..4 {
+            p.publish_event(EventPayload::new("retry", Severity::Info, format!("filler {i}"))).unwrap();
+        }
+        let sender = std::thread::spawn(move || {
+            p.publish_event(EventPayload::new("camera_lost", Severity::Warning, "waited")).unwrap();
+        });
+        let mut last = String::new();
+        for _ in 0..5 {
+            if let Some(Request::Event(e)) = rx.recv().await {
+                last = e.message;
+            }
+        }
+        sender.join().unwrap();
+        assert_eq!(last, "waited");
     }
 
     #[test]
