@@ -12,6 +12,9 @@ mod cli;
 
 fn main() -> ExitCode {
     let args = cli::Cli::parse();
+    if !args.is_daemon() {
+        default_sigpipe();
+    }
     tracing_subscriber::fmt()
         .with_env_filter(cli::log_filter(&args))
         .with_writer(std::io::stderr)
@@ -30,5 +33,17 @@ fn main() -> ExitCode {
                 ExitCode::from(1)
             }
         }
+    }
+}
+
+/// A one-shot command whose stdout is closed (`wheatd check-config F --json | head -c 1`) ends
+/// quietly on SIGPIPE, as other Unix tools do, instead of a panic in `println!` (Rust ignores
+/// SIGPIPE by default). The daemon commands keep it ignored: they write to sockets.
+fn default_sigpipe() {
+    #[cfg(unix)]
+    // SAFETY: called first in `main`, before any other thread exists; `SIG_DFL` is a valid
+    // disposition for SIGPIPE.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
 }

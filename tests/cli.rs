@@ -270,3 +270,28 @@ fn significant_digits_counts_as_written() {
         assert_eq!(significant_digits(s), n, "{s}");
     }
 }
+
+/// Regression: `println!` panicked ("failed printing to stdout: Broken pipe", with a
+/// backtrace under RUST_BACKTRACE) when stdout was a pipe its reader had closed
+/// (`wheatd check-config F --json | head -c 1`). A one-shot command now ends on SIGPIPE, quietly.
+#[test]
+fn a_closed_stdout_ends_a_command_quietly_not_with_a_panic() {
+    use std::os::unix::process::ExitStatusExt;
+    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/demo.toml");
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let o = Command::new(env!("CARGO_BIN_EXE_wheatd"))
+        .args(["check-config", config.to_str().unwrap(), "--json"])
+        .env("RUST_BACKTRACE", "1")
+        .stdout(writer)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!err.contains("panicked") && !err.contains("Broken pipe"), "{err}");
+    assert_eq!(o.status.signal(), Some(libc_sigpipe()), "{:?}: {err}", o.status);
+}
+
+/// SIGPIPE's number on Linux.
+fn libc_sigpipe() -> i32 {
+    13
+}

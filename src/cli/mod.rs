@@ -80,6 +80,14 @@ enum Command {
     Cameras(cameras::Args),
 }
 
+impl Cli {
+    /// Whether the command runs the daemon (`run`, `scan`, `demo`: MQTT over sockets), as
+    /// opposed to a one-shot command that prints and exits.
+    pub fn is_daemon(&self) -> bool {
+        matches!(self.command, Command::Run(_) | Command::Scan(_) | Command::Demo(_))
+    }
+}
+
 /// An error that maps to exit code 2 (bad usage or bad config).
 #[derive(Debug, thiserror::Error)]
 #[error("{0}")]
