@@ -11,6 +11,9 @@ use wheat3dgs::sim::Preset;
 use wheat3dgs::store::dataset::Dataset;
 use wheat3dgs::store::masks::ViewMasks;
 
+#[path = "files/mod.rs"]
+mod files;
+
 fn wheatd(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_wheatd")).args(args).env("RUST_LOG", "error").output().unwrap()
 }
@@ -85,27 +88,11 @@ fn detect_with_out_writes_under_it_and_leaves_the_dataset_alone() {
     let dir = tempfile::tempdir().unwrap();
     let ds = dir.path().join("tiny");
     wheat3dgs::sim::write_dataset(Preset::Tiny, 3, &ds).unwrap();
-    let files = |p: &Path| -> Vec<String> {
-        let mut v = Vec::new();
-        let mut stack = vec![p.to_path_buf()];
-        while let Some(d) = stack.pop() {
-            for e in std::fs::read_dir(&d).unwrap() {
-                let e = e.unwrap().path();
-                if e.is_dir() {
-                    stack.push(e);
-                } else {
-                    v.push(e.strip_prefix(p).unwrap().display().to_string());
-                }
-            }
-        }
-        v.sort();
-        v
-    };
-    let before = files(&ds);
+    let before = files::tree(&ds);
     let out = dir.path().join("detections");
     let o = wheatd(&["detect", ds.to_str().unwrap(), "--out", out.to_str().unwrap()]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    assert_eq!(files(&ds), before, "nothing written into the dataset");
+    assert_eq!(files::tree(&ds), before, "nothing written into the dataset");
     for f in ["masks.coco.json", "masks/p1_c01.json", "masks/overlay/p1_c01.png", "masks/p3_c12.json"] {
         assert!(out.join(f).is_file(), "{f}");
     }

@@ -10,6 +10,9 @@ use wheat3dgs::pipeline::{self, ProcessOptions, ProcessOutcome, Stage, StageStat
 use wheat3dgs::publish::PlotSummary;
 use wheat3dgs::sim::Preset;
 
+#[path = "files/mod.rs"]
+mod files;
+
 /// Training steps of the test runs: short, so the whole pipeline runs in seconds.
 const STEPS: u64 = 200;
 
@@ -261,25 +264,11 @@ fn a_downscaled_run_works_scaled_and_writes_full_resolution_files() {
     assert_eq!(again.metrics.train.resolution.working, [k.width, k.height]);
 }
 
-/// Copies a result folder (files only, recursively).
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for e in std::fs::read_dir(from).unwrap() {
-        let e = e.unwrap();
-        let p = e.path();
-        if p.is_dir() {
-            copy_dir(&p, &to.join(e.file_name()));
-        } else {
-            std::fs::copy(&p, to.join(e.file_name())).unwrap();
-        }
-    }
-}
-
 #[test]
 fn rerun_redoes_only_the_stage_whose_output_was_deleted() {
     let (out, _) = first_run();
     let copy = tmp_root().join("resume");
-    copy_dir(out, &copy);
+    files::copy_dir(out, &copy);
     let heads_before = std::fs::read(copy.join("heads.csv")).unwrap();
     let summary_before = std::fs::read(copy.join("summary.json")).unwrap();
 
@@ -311,23 +300,6 @@ fn rerun_redoes_only_the_stage_whose_output_was_deleted() {
     assert_ne!(std::fs::read(copy.join("summary.json")).unwrap(), summary_before);
 }
 
-/// Every file under `dir` with its bytes.
-fn snapshot(dir: &Path) -> std::collections::BTreeMap<PathBuf, Vec<u8>> {
-    let mut m = std::collections::BTreeMap::new();
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                stack.push(p);
-            } else {
-                m.insert(p.strip_prefix(dir).unwrap().to_path_buf(), std::fs::read(&p).unwrap());
-            }
-        }
-    }
-    m
-}
-
 /// Guards issue 18 (5): `process` only reads its input; its detections go into its own result
 /// folder, so two results of one dataset (different detector settings) never see each other's
 /// masks, and training and segmentation read the result's masks.
@@ -335,25 +307,25 @@ fn snapshot(dir: &Path) -> std::collections::BTreeMap<PathBuf, Vec<u8>> {
 fn process_never_writes_into_its_input_and_results_keep_their_own_masks() {
     let ds = tmp_root().join("read-only-input");
     wheat3dgs::sim::write_dataset(Preset::Tiny, 1, &ds).unwrap();
-    let before = snapshot(&ds);
+    let before = files::tree(&ds);
     let mut a = opts();
     a.train.steps = 20;
     let out_a = tmp_root().join("own-masks-a");
     pipeline::process(&ds, &out_a, &a).unwrap();
-    assert_eq!(snapshot(&ds), before, "the dataset is unchanged");
+    assert_eq!(files::tree(&ds), before, "the dataset is unchanged");
     let dataset = wheat3dgs::store::dataset::Dataset::open(&ds).unwrap();
     for v in &dataset.views {
         assert!(out_a.join("masks").join(format!("{}.json", v.name)).is_file(), "{} detected", v.name);
     }
-    let masks_a = snapshot(&out_a.join("masks"));
+    let masks_a = files::tree(&out_a.join("masks"));
     // Another result with a stricter detector: its own masks, A's untouched, the input too.
     let mut b = a.clone();
     b.perceive.classical.min_score = 0.9;
     let out_b = tmp_root().join("own-masks-b");
     pipeline::process(&ds, &out_b, &b).unwrap();
-    assert_eq!(snapshot(&ds), before, "the dataset is unchanged");
-    assert_eq!(snapshot(&out_a.join("masks")), masks_a, "result A's masks are its own");
-    assert_ne!(snapshot(&out_b.join("masks")), masks_a, "result B detected with its own settings");
+    assert_eq!(files::tree(&ds), before, "the dataset is unchanged");
+    assert_eq!(files::tree(&out_a.join("masks")), masks_a, "result A's masks are its own");
+    assert_ne!(files::tree(&out_b.join("masks")), masks_a, "result B detected with its own settings");
     // A rerun of A finds its detections current and redoes nothing.
     let o = pipeline::process(&ds, &out_a, &a).unwrap();
     assert!(o.stages.iter().all(|s| s.status == StageStatus::Reused), "{:?}", statuses(&o));

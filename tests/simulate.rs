@@ -1,11 +1,13 @@
 //! `wheatd simulate`: a complete dataset, byte-identical for the same seed, readable by the
 //! dataset reader, with one-line errors for bad usage.
 
-use std::collections::BTreeMap;
 use std::path::Path;
 use std::process::Command;
 
 use wheat3dgs::store::dataset::Dataset;
+
+#[path = "files/mod.rs"]
+mod files;
 
 fn simulate(out: &Path, seed: u64) {
     let st = Command::new(env!("CARGO_BIN_EXE_wheatd"))
@@ -16,23 +18,6 @@ fn simulate(out: &Path, seed: u64) {
     assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
 }
 
-/// Every file under `root` (relative path → bytes).
-fn tree(root: &Path) -> BTreeMap<String, Vec<u8>> {
-    fn walk(root: &Path, dir: &Path, out: &mut BTreeMap<String, Vec<u8>>) {
-        for e in std::fs::read_dir(dir).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                walk(root, &p, out);
-            } else {
-                out.insert(p.strip_prefix(root).unwrap().display().to_string(), std::fs::read(&p).unwrap());
-            }
-        }
-    }
-    let mut out = BTreeMap::new();
-    walk(root, root, &mut out);
-    out
-}
-
 #[test]
 fn same_seed_gives_byte_identical_datasets() {
     let dir = tempfile::tempdir().unwrap();
@@ -40,7 +25,7 @@ fn same_seed_gives_byte_identical_datasets() {
     simulate(&a, 7);
     simulate(&b, 7);
     simulate(&c, 8);
-    let (ta, tb, tc) = (tree(&a), tree(&b), tree(&c));
+    let (ta, tb, tc) = (files::tree(&a), files::tree(&b), files::tree(&c));
     assert_eq!(ta.keys().collect::<Vec<_>>(), tb.keys().collect::<Vec<_>>());
     for (k, v) in &ta {
         assert!(v == &tb[k], "{k} differs between two runs with the same seed");

@@ -16,6 +16,9 @@ use wheat3dgs::splat::vulkan::{DeviceSelector, VulkanContext};
 use wheat3dgs::store::dataset::Dataset;
 use wheat3dgs::store::masks::ViewMasks;
 
+#[path = "files/mod.rs"]
+mod files;
+
 /// The tiny dataset (seed 1), generated once per test run into cargo's temp folder for
 /// integration tests (rewritten each run; the simulator is byte-deterministic).
 fn tiny() -> &'static Path {
@@ -164,8 +167,8 @@ fn head_weighted_training_reads_the_view_masks_and_rejects_masks_of_another_size
     // A copy of `tiny` whose masks/ are the simulator's ground-truth masks.
     let dir = tempfile::tempdir().unwrap();
     let ds_dir = dir.path().join("tiny");
-    copy_dir(tiny(), &ds_dir);
-    copy_dir(&ds_dir.join("gt/masks"), &ds_dir.join("masks"));
+    files::copy_dir(tiny(), &ds_dir);
+    files::copy_dir(&ds_dir.join("gt/masks"), &ds_dir.join("masks"));
     let cfg = TrainConfig { seed: 1, head_weight: 4.0, ..TrainConfig::for_steps(20) };
     let open = |cfg: &TrainConfig| {
         let ds = Dataset::open(&ds_dir).unwrap();
@@ -220,7 +223,7 @@ fn stereo_initialisation_puts_points_on_the_surfaces_of_a_scan_without_sparse_po
     // below 3.5 cm and below 1/2.5 of random's.
     let dir = tempfile::tempdir().unwrap();
     let ds_dir = dir.path().join("tiny");
-    copy_dir(tiny(), &ds_dir);
+    files::copy_dir(tiny(), &ds_dir);
     let surface: Vec<[f64; 3]> = Dataset::open(&ds_dir).unwrap().points3d.iter().map(|p| p.xyz).collect();
     std::fs::write(ds_dir.join("sparse/0/points3D.txt"), "# no points\n").unwrap();
     let ds = Dataset::open(&ds_dir).unwrap();
@@ -254,19 +257,6 @@ fn stereo_initialisation_puts_points_on_the_surfaces_of_a_scan_without_sparse_po
     assert!(ms < 0.035 && ms < mr / 2.5, "median distance to the surface: stereo {ms} m, random {mr} m");
     // Seeded: the same points again.
     assert_eq!(initial_gaussians(&ds, &stereo_cfg).unwrap().gaussians, stereo.gaussians);
-}
-
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for e in std::fs::read_dir(from).unwrap() {
-        let e = e.unwrap();
-        let target = to.join(e.file_name());
-        if e.file_type().unwrap().is_dir() {
-            copy_dir(&e.path(), &target);
-        } else {
-            std::fs::copy(e.path(), target).unwrap();
-        }
-    }
 }
 
 #[test]
@@ -399,7 +389,7 @@ fn cli_trains_at_a_lower_resolution_and_says_so() {
 /// A copy of `tiny` as a COLMAP folder that no rig wrote: images named `IMG_<n>.png` with `n`
 /// running backwards (so name order is not the model's listing order).
 fn foreign_copy(to: &Path) {
-    copy_dir(tiny(), to);
+    files::copy_dir(tiny(), to);
     let images = to.join("sparse/0/images.txt");
     let mut text = std::fs::read_to_string(&images).unwrap();
     let ds = Dataset::open(tiny()).unwrap();

@@ -672,12 +672,18 @@ impl Run<'_> {
         let reused = matches!(read_json(self.out.join("detect.json"))?, DetectRecord::Reused { .. });
         let cfg =
             TrainConfig { weight_masks: self.opts.train.weight_masks && !reused, ..self.opts.train.clone() };
-        let m =
-            train::train_dataset(self.ds.clone(), &dir, &cfg, self.opts.backend, &self.opts.device, |s| {
+        let m = train::train_dataset(
+            self.ds.clone(),
+            &dir,
+            &cfg,
+            self.opts.backend,
+            &self.opts.device,
+            |s| {
                 if s.step % every == 0 || s.step == steps {
-                    tracing::info!(step = s.step, steps, loss = s.loss, gaussians = s.gaussians, "training");
+                    tracing::info!(step = s.step, steps, loss = %wheat3dgs_core::text::significant(f64::from(s.loss), 4), gaussians = s.gaussians, "training");
                 }
-            })?;
+            },
+        )?;
         tracing::info!(gaussians = m.gaussians, psnr = ?m.psnr, ssim = ?m.ssim, "trained");
         let mut outs = vec![
             (Root::Result, "train/gaussians.ply".to_string()),
