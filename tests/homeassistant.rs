@@ -17,10 +17,8 @@ use std::time::Duration;
 use rumqttc::QoS;
 use serde_json::{json, Value};
 use wheat3dgs::config::MqttConfig;
-use wheat3dgs::phenotype::{anova_by_trait, row_summaries};
 use wheat3dgs::publish::{
-    Discovery, DiscoveryPlot, Link, Phase, PlotSummary, Publisher, PublisherOptions, Quality, StatePayload,
-    SummaryInput, Topics,
+    Discovery, DiscoveryPlot, Link, Phase, PlotSummary, Publisher, PublisherOptions, StatePayload, Topics,
 };
 use wheat3dgs::store::heads::HeadRecord;
 
@@ -77,20 +75,7 @@ fn summary() -> PlotSummary {
             }
         })
         .collect();
-    let rows = row_summaries(&heads, None);
-    let anova = anova_by_trait(&heads);
-    PlotSummary::new(SummaryInput {
-        rig_id: RIG,
-        scan_id: "20260612T0100Z",
-        plot_id: "plot_07",
-        captured_at: time::macros::datetime!(2026-06-12 01:00 UTC),
-        n_views: 36,
-        rows: &rows,
-        anova: &anova,
-        quality: Quality { psnr: Some(27.0), ssim: Some(0.8), views_used: 36, cameras_missing: vec![] },
-        warnings: vec![],
-    })
-    .unwrap()
+    observer::summary_of(&heads, "20260612T0100Z", "plot_07")
 }
 
 async fn wait_link(p: &Publisher, what: &str, f: impl FnMut(&Link) -> bool) {
@@ -163,6 +148,10 @@ async fn discovery_documents_are_retained_and_their_templates_read_what_the_daem
     while seen.len() < 13 {
         seen.extend(ha.until_marker().await);
     }
+    // Some may have reached `ha` live, still on their way when it subscribed; now that all are
+    // at the broker, a Home Assistant starting later gets every one retained.
+    let mut late = Observer::connect(broker.port, "homeassistant/#").await;
+    let seen = late.until_marker().await;
     assert!(seen.iter().all(|m| m.retain && m.qos == QoS::AtLeastOnce), "retained, QoS 1");
     let docs = configs(&seen);
     // 3 rig sensors + heads of the plot + 3 rows x 3 traits.

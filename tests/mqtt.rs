@@ -14,10 +14,9 @@ use std::time::Duration;
 use rumqttc::QoS;
 use serde_json::Value;
 use wheat3dgs::config::MqttConfig;
-use wheat3dgs::phenotype::{anova_by_trait, row_summaries};
 use wheat3dgs::publish::{
-    EventPayload, Link, Outbox, Phase, PlotSummary, Publisher, PublisherOptions, Quality, ScanCommand,
-    Severity, StatePayload, StatsPayload, SummaryInput,
+    EventPayload, Link, Outbox, Phase, PlotSummary, Publisher, PublisherOptions, ScanCommand, Severity,
+    StatePayload, StatsPayload,
 };
 use wheat3dgs::store::heads::HeadRecord;
 
@@ -74,20 +73,7 @@ fn head(id: u32, row: u32, length: f64) -> HeadRecord {
 fn summary(scan_id: &str, plot_id: &str) -> PlotSummary {
     let heads: Vec<HeadRecord> =
         (0..12).map(|i| head(i + 1, 1 + i % 3, 6.0 + f64::from(i % 3) + 0.1 * f64::from(i))).collect();
-    let rows = row_summaries(&heads, None);
-    let anova = anova_by_trait(&heads);
-    PlotSummary::new(SummaryInput {
-        rig_id: RIG,
-        scan_id,
-        plot_id,
-        captured_at: time::macros::datetime!(2026-06-12 01:00 UTC),
-        n_views: 36,
-        rows: &rows,
-        anova: &anova,
-        quality: Quality { psnr: Some(27.0), ssim: Some(0.8), views_used: 36, cameras_missing: vec![] },
-        warnings: vec![],
-    })
-    .unwrap()
+    observer::summary_of(&heads, scan_id, plot_id)
 }
 
 fn mosquitto_pub(port: u16, topic: &str, payload: &[u8], retain: bool) {

@@ -9,6 +9,9 @@ use serde_json::Value;
 use tokio::sync::mpsc;
 
 use super::broker::free_port;
+use wheat3dgs::phenotype::{anova_by_trait, row_summaries};
+use wheat3dgs::publish::{PlotSummary, Quality, SummaryInput};
+use wheat3dgs::store::heads::HeadRecord;
 
 /// Upper bound of every wait (the CI machine is small and busy).
 const WAIT: Duration = Duration::from_secs(20);
@@ -115,4 +118,23 @@ impl Drop for Observer {
     fn drop(&mut self) {
         self.task.abort();
     }
+}
+
+/// The summary of `heads` as rig `rig1` publishes it for `scan_id` / `plot_id` (36 views,
+/// PSNR 27, captured 2026-06-12 01:00 UTC).
+pub fn summary_of(heads: &[HeadRecord], scan_id: &str, plot_id: &str) -> PlotSummary {
+    let rows = row_summaries(heads, None);
+    let anova = anova_by_trait(heads);
+    PlotSummary::new(SummaryInput {
+        rig_id: "rig1",
+        scan_id,
+        plot_id,
+        captured_at: time::macros::datetime!(2026-06-12 01:00 UTC),
+        n_views: 36,
+        rows: &rows,
+        anova: &anova,
+        quality: Quality { psnr: Some(27.0), ssim: Some(0.8), views_used: 36, cameras_missing: vec![] },
+        warnings: vec![],
+    })
+    .unwrap()
 }
