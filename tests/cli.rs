@@ -295,3 +295,32 @@ fn a_closed_stdout_ends_a_command_quietly_not_with_a_panic() {
 fn libc_sigpipe() -> i32 {
     13
 }
+
+/// `scripts/gpu-bench.sh` (issue 19) end to end with this build's binary, on a small scene and
+/// a short training: one JSON file with the bench rows, the training's figures and the device
+/// (lavapipe here, or none: then its error and the CPU's rows).
+#[test]
+fn gpu_bench_script_writes_one_json_of_its_figures() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("gpu.json");
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/gpu-bench.sh");
+    let o = Command::new("bash")
+        .arg(&script)
+        .arg(&out)
+        .env("WHEATD", env!("CARGO_BIN_EXE_wheatd"))
+        .envs([("PRESET", "tiny"), ("STEPS", "20"), ("GAUSSIANS", "2000"), ("MAX_GAUSSIANS", "5000")])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}{}", text(&o.stdout), text(&o.stderr));
+    let v: Value = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
+    assert_eq!(v["schema"], "wheat3dgs.gpu-bench/1");
+    let rows = v["bench_splat"].as_array().unwrap();
+    assert!(
+        !rows.is_empty()
+            && rows.iter().all(|r| r["gaussians"] == 2000 && r["steps_per_s"].as_f64().unwrap() > 0.0)
+    );
+    assert!(v["vulkan_device"].is_string() != v["vulkan_error"].is_string(), "a device or why not: {v}");
+    assert_eq!(v["train"]["steps"], 20);
+    assert!(v["train"]["psnr"].as_f64().unwrap() > 0.0, "{v}");
+    assert!(text(&o.stdout).contains("steps/s, held-out PSNR"), "{}", text(&o.stdout));
+}

@@ -22,12 +22,19 @@ pub struct Args {
     /// Skip the CPU backend.
     #[arg(long)]
     pub no_cpu: bool,
+    /// Print the figures as one JSON document (`device`, `device_error`, `rows`, `peak_rss_bytes`).
+    #[arg(long)]
+    pub json: bool,
 }
 
 pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     // The Vulkan backend always runs (the CPU one too unless --no-cpu): --device always applies.
     let device = a.device.as_deref().unwrap_or("auto");
     let report = wheat3dgs::splat::bench::run(&a.gaussians, a.width, a.height, a.steps, device, !a.no_cpu)?;
+    if a.json {
+        super::print_json(&report)?;
+        return Ok(ExitCode::SUCCESS);
+    }
     print!("{report}");
     Ok(ExitCode::SUCCESS)
 }

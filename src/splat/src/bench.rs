@@ -186,6 +186,27 @@ pub struct BenchReport {
     pub peak_rss_bytes: Option<u64>,
 }
 
+/// `bench-splat --json`: `{"device": name | null, "device_error": why | null, "rows": [...],
+/// "peak_rss_bytes"}`.
+impl Serialize for BenchReport {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        #[derive(Serialize)]
+        struct Json<'a> {
+            device: Option<&'a str>,
+            device_error: Option<&'a str>,
+            rows: &'a [BenchRow],
+            peak_rss_bytes: Option<u64>,
+        }
+        Json {
+            device: self.device.as_deref().ok(),
+            device_error: self.device.as_ref().err().map(String::as_str),
+            rows: &self.rows,
+            peak_rss_bytes: self.peak_rss_bytes,
+        }
+        .serialize(s)
+    }
+}
+
 /// `wheatd bench-splat`: runs [`bench_scene`] for every count in `gaussians`. Without a Vulkan
 /// device it runs the CPU only (the report says why).
 pub fn run(
