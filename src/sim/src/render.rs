@@ -284,7 +284,9 @@ impl<'a> Renderer<'a> {
         height: usize,
     ) -> Vec<HeadVisibility> {
         let heads = &self.scene.heads;
-        let mut visible = vec![0u64; heads.len() + 1];
+        // Ids have gaps in a night's scene (heads not yet emerged): index by id.
+        let max_id = heads.iter().map(|h| h.id as usize).max().unwrap_or(0);
+        let mut visible = vec![0u64; max_id + 1];
         for &l in labels {
             if let Some(v) = visible.get_mut(l as usize) {
                 *v += 1;
