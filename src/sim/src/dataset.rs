@@ -79,11 +79,31 @@ fn sample_points(render: &Render, view: &View, n: usize, seed: u64, out: &mut Ve
 pub fn write_dataset(preset: Preset, seed: u64, out_dir: impl AsRef<Path>) -> Result<SimSummary, SimError> {
     let start = Instant::now();
     let scene = Scene::generate(preset, seed);
+    write_scene(&scene, start, out_dir.as_ref())
+}
+
+/// [`write_dataset`] for the plot on `night` of the season ([`Scene::generate_night`]): only the
+/// heads emerged by then are in the images, masks and truth (their ids have gaps), and
+/// `gt/sim.json` also holds the night and every genotype's growth parameters.
+pub fn write_dataset_night(
+    preset: Preset,
+    seed: u64,
+    night: u32,
+    out_dir: impl AsRef<Path>,
+) -> Result<SimSummary, SimError> {
+    let start = Instant::now();
+    let scene = Scene::generate_night(preset, seed, night);
+    write_scene(&scene, start, out_dir.as_ref())
+}
+
+/// Renders and writes `scene` (generated since `start`).
+fn write_scene(scene: &Scene, start: Instant, out_dir: &Path) -> Result<SimSummary, SimError> {
+    let (preset, seed) = (scene.preset, scene.seed);
     let generate_s = start.elapsed().as_secs_f64();
-    let writer = DatasetWriter::create(out_dir.as_ref())?;
+    let writer = DatasetWriter::create(out_dir)?;
     let views = rig::views(preset, &scene.plot);
     let t = Instant::now();
-    let renderer = Renderer::new(&scene);
+    let renderer = Renderer::new(scene);
     let shadow_map_s = t.elapsed().as_secs_f64();
 
     let mut tally = VisibilityTally::default();
@@ -136,6 +156,7 @@ pub fn write_dataset(preset: Preset, seed: u64, out_dir: impl AsRef<Path>) -> Re
         heads_seen: records.iter().filter(|r| r.n_views > 0).count(),
         visible_instances: view_info.iter().map(|v| v.instances).sum(),
         n_points3d: points.len(),
+        night: scene.night,
         genotypes: scene
             .genotypes
             .iter()
@@ -148,6 +169,8 @@ pub fn write_dataset(preset: Preset, seed: u64, out_dir: impl AsRef<Path>) -> Re
                 width_cm_mean: g.width_cm.0,
                 width_cm_sd: g.width_cm.1,
                 awned: g.awn_length_cm.is_some(),
+                heading_night: scene.night.map(|_| g.growth.heading_night),
+                growth_tau_nights: scene.night.map(|_| g.growth.tau_nights),
             })
             .collect(),
         views: view_info,
@@ -222,5 +245,46 @@ mod tests {
         assert!(!masks.instances.is_empty());
         assert!(masks.instances.iter().all(|i| matches!(i.visibility, Some(v) if v > 0.0 && v <= 1.0)));
         assert!(sa.info.heads_seen * 10 >= sa.info.n_heads * 9);
+    }
+
+    #[test]
+    fn a_nights_dataset_records_the_night_and_the_growth() {
+        let (seed, night) = (2, 3);
+        let dir = tempfile::tempdir().unwrap();
+        let s = write_dataset_night(Preset::Tiny, seed, night, dir.path()).unwrap();
+        let scene = Scene::generate_night(Preset::Tiny, seed, night);
+        let mature = Scene::generate(Preset::Tiny, seed);
+        assert!(!scene.heads.is_empty() && scene.heads.len() < mature.heads.len());
+        assert_eq!(s.info.n_heads, scene.heads.len());
+        assert_eq!(s.info.night, Some(night));
+        let text = std::fs::read_to_string(dir.path().join("gt/sim.json")).unwrap();
+        let read: SimInfo = serde_json::from_str(&text).unwrap();
+        assert_eq!(read.night, Some(night));
+        for (gi, g) in read.genotypes.iter().zip(&scene.genotypes) {
+            let h = gi.heading_night.expect("heading night written for a night's plot");
+            assert!((h - g.growth.heading_night).abs() < 1e-12);
+            assert!((gi.growth_tau_nights.unwrap() - g.growth.tau_nights).abs() < 1e-12);
+        }
+        // gt/heads.csv and gt/heads/<id>.ply hold exactly the emerged heads, with their ids.
+        let csv = std::fs::read_to_string(dir.path().join("gt/heads.csv")).unwrap();
+        let ids: Vec<u32> =
+            csv.lines().skip(1).map(|l| l.split(',').next().unwrap().parse().unwrap()).collect();
+        assert_eq!(ids, scene.heads.iter().map(|h| h.id).collect::<Vec<_>>());
+        for id in &ids {
+            assert!(dir.path().join(format!("gt/heads/{id}.ply")).exists());
+        }
+        assert!(
+            s.info.heads_seen * 10 >= s.info.n_heads * 8,
+            "{} of {} seen",
+            s.info.heads_seen,
+            s.info.n_heads
+        );
+
+        // The mature plot's gt/sim.json carries none of the new fields (bytes as before).
+        let m = tempfile::tempdir().unwrap();
+        write_dataset(Preset::Tiny, seed, m.path()).unwrap();
+        let text = std::fs::read_to_string(m.path().join("gt/sim.json")).unwrap();
+        assert!(!text.contains("night") && !text.contains("growth_tau"), "{text}");
+        assert_eq!(serde_json::from_str::<SimInfo>(&text).unwrap().night, None);
     }
 }

@@ -12,6 +12,18 @@
 //! [`render_masks`] for the ground-truth masks; or [`write_dataset`] for all of it on disk.
 //! The `full` preset is the `plot` scene rendered at the real camera's 3912 x 2960.
 //!
+//! The season ([`growth`]): `Scene::generate` is the mature plot; `Scene::generate_night(preset,
+//! seed, night)` is the same plot on night `night`, grown by a seeded model per genotype. Each
+//! genotype heads on its own night (spread over nights 0..4, ±0.25), its heads emerge over the
+//! 1.5 nights after that, and an emerged head's length and width are its mature (plateau) size
+//! times `1 - 0.6 exp(-age / tau)` (`tau` 1.2..2.2 nights per genotype, 1.25 `tau` for width),
+//! so 40 % at emergence and within 1 % of the plateau for every head from night 18. Heads not
+//! yet emerged are absent (no mesh, not in the truth; ids of the others do not change), and the
+//! layout, clutter and lighting are the mature plot's on every night. `Scene::truth_trajectory`
+//! gives the exact per-genotype truth over nights without rendering, and
+//! [`write_dataset_night`] writes a night's dataset (`gt/sim.json` gets the night and each
+//! genotype's heading night and time constant).
+//!
 //! Conventions (DESIGN.md §3): plot frame in metres, X across rows, Y along rows, Z up, soil at
 //! z = 0; cameras in OpenCV axes with world-to-camera poses. Pixel `(i, j)` covers
 //! `[i, i+1) x [j, j+1)` in image coordinates; its centre is `(i + 0.5, j + 0.5)` (COLMAP's
@@ -24,12 +36,14 @@
 //! part of a head: they carry id 0 in the label images (they still occlude), and are excluded
 //! from the head's mesh, volume, width and surface samples.
 //!
-//! Determinism: the same `(preset, seed)` gives byte-identical scenes, images, masks and files.
+//! Determinism: the same `(preset, seed)` (and night) gives byte-identical scenes, images, masks
+//! and files.
 //! Every random stream is a `ChaCha8Rng` seeded from the seed and a fixed stream number;
 //! rendering is parallel per band of tile rows, and no pixel value depends on scheduling.
 
 mod dataset;
 pub mod frames;
+pub mod growth;
 pub mod mesh;
 pub mod plant;
 mod raster;
@@ -41,8 +55,11 @@ mod shade;
 use std::fmt;
 use std::str::FromStr;
 
-pub use dataset::{write_dataset, GenotypeInfo, SimInfo, SimSummary, SimTimings, ViewInfo};
+pub use dataset::{
+    write_dataset, write_dataset_night, GenotypeInfo, SimInfo, SimSummary, SimTimings, ViewInfo,
+};
 pub use frames::SimFrameSource;
+pub use growth::{growth_fraction, GenotypeNightTruth, Growth, NightTruth, TraitStats};
 pub use render::{render, render_masks, HeadVisibility, Render, RenderOptions, Renderer};
 pub use scene::{HeadTruth, Scene};
 

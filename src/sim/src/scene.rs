@@ -3,7 +3,21 @@
 //!
 //! Random streams: genotypes, head layout, leaves and soil each draw from their own
 //! `ChaCha8Rng` seeded from `(seed, stream)`, so changing e.g. the number of leaves does not move
-//! a head.
+//! a head. Streams: 1 genotypes, 2 head layout, shape, stems and awns, 3 leaves, 4 soil,
+//! 5 lighting, 6 the genotypes' growth (heading night, time constant), 8 the heads' emergence
+//! (one draw per placed head in id order), 1000 + id surface samples, 7000 + view sparse points.
+//!
+//! Growth over the season ([`crate::growth`]): [`Scene::generate_night`] runs exactly the
+//! mature plot's generation (every draw of streams 1 to 5 as in [`Scene::generate`], which is
+//! guarded by digests), placing every head with its plateau size, so the layout, ids, stems,
+//! leaves, soil and lighting are the same on every night. A head emerged by the night (its
+//! emergence night `<= night`) is then rebuilt grown: its spine is the mature one scaled about
+//! the head base by the length fraction `fL` (same shape, curvature, inclination; exact length
+//! `fL` times the plateau's), its radius profile scaled by the width fraction `fW`, its awns
+//! drawn again from the mature head's awn draws with the awn length scaled by `fL`; truth
+//! (length, width, volume, centre, ...) is measured on that grown mesh. A head not emerged yet is
+//! absent: no surface, no awns, not in the truth (its stem and leaves stay), so a night's head
+//! ids have gaps and an emerging head never renumbers the others.
 
 use std::f64::consts::{PI, TAU};
 
@@ -12,6 +26,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
+use super::growth::{genotype_growth, Growth, EMERGENCE_SPREAD_NIGHTS};
 use super::mesh::TriMesh;
 use super::plant::{leaf_blade, spindle, tube, OrganMesh, Spine};
 use super::render::Render;
@@ -85,6 +100,8 @@ pub struct Genotype {
     pub awn_length_cm: Option<f64>,
     /// Linear albedo of the heads.
     pub head_albedo: [f32; 3],
+    /// Heading night and growth time constant over the season (`Scene::generate_night`).
+    pub growth: Growth,
 }
 
 /// One wheat head with its exact ground truth.
@@ -112,6 +129,11 @@ pub struct HeadTruth {
     pub curvature: f64,
     /// Angle of the chord from the vertical, degrees.
     pub inclination_deg: f64,
+    /// When the head emerges, nights (drawn for every head, also of the mature plot).
+    pub emergence_night: f64,
+    /// Fractions of the plateau length and width the head has grown to: both 1 in the mature
+    /// plot of `Scene::generate`, `Growth::{length,width}_fraction` of its age in a night's.
+    pub growth_fraction: [f64; 2],
 }
 
 impl HeadTruth {
@@ -148,6 +170,9 @@ pub struct Lighting {
 pub struct Scene {
     pub preset: Preset,
     pub seed: u64,
+    /// The night of the season (`Scene::generate_night`); `None` for the mature plot of
+    /// `Scene::generate`.
+    pub night: Option<u32>,
     pub params: PresetParams,
     pub plot: PlotInfo,
     /// One genotype per row, in row order.
@@ -212,7 +237,8 @@ fn scale(a: [f32; 3], s: f32) -> [f32; 3] {
 
 /// Six (or `n`) genotypes whose mean lengths are spread over 6.5..11.5 cm and mean widths over
 /// 0.9..1.7 cm, each assigned to rows in a seeded order, so neighbouring rows differ.
-fn genotypes(n: u32, rng: &mut ChaCha8Rng) -> Vec<Genotype> {
+/// Their growth parameters come from `rng_growth` (see [`crate::growth`]).
+fn genotypes(n: u32, rng: &mut ChaCha8Rng, rng_growth: &mut ChaCha8Rng) -> Vec<Genotype> {
     let n = n.max(1) as usize;
     let spread = |lo: f64, hi: f64, rng: &mut ChaCha8Rng| -> Vec<f64> {
         let mut v: Vec<f64> = (0..n)
@@ -237,6 +263,7 @@ fn genotypes(n: u32, rng: &mut ChaCha8Rng) -> Vec<Genotype> {
         [0.30, 0.38, 0.14], // still green
         [0.50, 0.40, 0.26], // buff
     ];
+    let growth = genotype_growth(n, rng_growth);
     (0..n)
         .map(|i| {
             let awned = rng.gen_bool(0.5);
@@ -250,6 +277,7 @@ fn genotypes(n: u32, rng: &mut ChaCha8Rng) -> Vec<Genotype> {
                 profile_exponent: rng.gen_range(0.35..0.7),
                 awn_length_cm: awned.then(|| rng.gen_range(4.0..8.0)),
                 head_albedo: palette[i % palette.len()],
+                growth: growth[i],
             }
         })
         .collect()
@@ -374,13 +402,88 @@ fn leaf(
     m
 }
 
+/// A head's closed surface along `spine` with the largest diameter `width`, coloured like its
+/// genotype (`shade` scales the albedo), and its ring radii.
+fn head_surface(
+    spine: &Spine,
+    width: f64,
+    g: &Genotype,
+    warp: f64,
+    id: u32,
+    shade: f32,
+    spikelets: f32,
+) -> (SceneMesh, Vec<f64>) {
+    let (organ, radii) = spindle(spine, head_profile(width, g.profile_exponent, warp), HEAD_SEGMENTS);
+    let mut surface = SceneMesh::new(organ, Material::Head, id, scale(g.head_albedo, shade));
+    // Tips and bases a little paler, like drying glumes.
+    for (a, uv) in surface.albedo.iter_mut().zip(&surface.uv) {
+        let edge = (2.0 * uv[0] - 1.0).abs().powi(4);
+        *a = mix(*a, [0.62, 0.58, 0.40], 0.35 * edge);
+    }
+    surface.pattern = spikelets;
+    (surface, radii)
+}
+
+/// The ground truth of a head built from `spine`, `surface` (ring radii `radii`) and `awns`.
+#[allow(clippy::too_many_arguments)]
+fn head_truth(
+    id: u32,
+    row: u32,
+    g: &Genotype,
+    spine: Spine,
+    surface: SceneMesh,
+    radii: &[f64],
+    awns: Option<SceneMesh>,
+    emergence_night: f64,
+    growth_fraction: [f64; 2],
+) -> HeadTruth {
+    let length_m = spine.arc_length();
+    let width_m = 2.0 * radii.iter().cloned().fold(0.0, f64::max);
+    let volume_m3 = surface.mesh.volume();
+    let centre = surface.mesh.solid_centroid().unwrap_or(spine.points[SPINE_POINTS / 2]);
+    HeadTruth {
+        id,
+        row,
+        genotype: g.name.clone(),
+        curvature: spine.curvature(),
+        inclination_deg: spine.inclination_deg(),
+        spine,
+        surface,
+        awns,
+        length_m,
+        width_m,
+        volume_m3,
+        centre,
+        emergence_night,
+        growth_fraction,
+    }
+}
+
 impl Scene {
-    /// Generates the plot of `preset` from `seed` (deterministic).
+    /// Generates the mature plot of `preset` from `seed` (deterministic): every head at its
+    /// plateau size.
     pub fn generate(preset: Preset, seed: u64) -> Scene {
+        Scene::build(preset, seed, None, true)
+    }
+
+    /// The plot of `(preset, seed)` on `night` of the season (deterministic), grown by the
+    /// model of [`crate::growth`]. The layout is that of [`Scene::generate`] on every night:
+    /// heads are placed (collision-checked) at their plateau size, keep their ids and stem
+    /// positions, and only their surface, spine and awns are built at the grown size; heads
+    /// that have not emerged by `night` are absent (so ids have gaps). Clutter (stems, leaves,
+    /// soil), the lighting and the plot (bounds included) are the mature plot's.
+    pub fn generate_night(preset: Preset, seed: u64, night: u32) -> Scene {
+        Scene::build(preset, seed, Some(night), true)
+    }
+
+    /// The plot, mature (`night` None) or on `night`; `with_clutter` false leaves out the
+    /// stem, leaf and soil meshes (for the truth alone: no head depends on them).
+    pub(crate) fn build(preset: Preset, seed: u64, night: Option<u32>, with_clutter: bool) -> Scene {
         let params = preset.params();
         let [px, py] = params.plot_size;
         let mut rng_geno = ChaCha8Rng::seed_from_u64(stream(seed, 1));
-        let genotypes = genotypes(params.rows, &mut rng_geno);
+        let mut rng_growth = ChaCha8Rng::seed_from_u64(stream(seed, 6));
+        let genotypes = genotypes(params.rows, &mut rng_geno, &mut rng_growth);
         let row_width = px / params.rows as f64;
         let rows: Vec<RowInfo> = genotypes
             .iter()
@@ -394,7 +497,11 @@ impl Scene {
 
         let mut rng = ChaCha8Rng::seed_from_u64(stream(seed, 2));
         let mut rng_leaf = ChaCha8Rng::seed_from_u64(stream(seed, 3));
+        let mut rng_emerge = ChaCha8Rng::seed_from_u64(stream(seed, 8));
         let mut heads: Vec<HeadTruth> = Vec::new();
+        let mut placed_heads = 0u32;
+        // Highest point of the mature heads: the canopy top on every night.
+        let mut mature_top = 0.0f64;
         let mut capsules: Vec<Capsules> = Vec::new();
         let mut clutter: Vec<SceneMesh> = Vec::new();
         let n = params.heads_per_row.max(1);
@@ -434,76 +541,104 @@ impl Scene {
                 let Some((stem_base, top, dir, spine, cap, width, warp, length, phi)) = placed else {
                     continue;
                 };
-                let id = heads.len() as u32 + 1;
-                let (organ, radii) =
-                    spindle(&spine, head_profile(width, g.profile_exponent, warp), HEAD_SEGMENTS);
+                placed_heads += 1;
+                let id = placed_heads;
+                let emergence = g.growth.heading_night + rng_emerge.gen_range(0.0..EMERGENCE_SPREAD_NIGHTS);
                 let shade = rng.gen_range(0.85..1.12) as f32;
-                let mut surface = SceneMesh::new(organ, Material::Head, id, scale(g.head_albedo, shade));
-                // Tips and bases a little paler, like drying glumes.
-                for (a, uv) in surface.albedo.iter_mut().zip(&surface.uv) {
-                    let edge = (2.0 * uv[0] - 1.0).abs().powi(4);
-                    *a = mix(*a, [0.62, 0.58, 0.40], 0.35 * edge);
-                }
                 let spikelets = (length / 0.0045).round().clamp(10.0, 30.0) as f32;
-                surface.pattern = spikelets;
+                let (surface, radii) = head_surface(&spine, width, g, warp, id, shade, spikelets);
+                // A grown head's awns repeat the mature head's draws (same spikelets).
+                let rng_awns = rng.clone();
                 let awns = g.awn_length_cm.map(|al| {
                     awns_mesh(&spine, &radii, spikelets as usize, 0.01 * al, phi, &mut rng, g.head_albedo)
                 });
                 // Stem (peduncle) from the soil to the head base, tangent to the head at the top.
                 let stem_len = (top - stem_base).norm();
                 let ctrl = top - dir * (0.35 * stem_len);
-                let line = bezier(stem_base, ctrl, top, 12);
                 let stem_r = rng.gen_range(0.0014..0.0022);
-                let mut stem = SceneMesh::new(
-                    tube(&line, |t| stem_r * (1.0 - 0.25 * t), 6, true),
-                    Material::Stem,
-                    0,
-                    [0.2, 0.32, 0.08],
-                );
-                for (a, uv) in stem.albedo.iter_mut().zip(&stem.uv) {
-                    *a = mix(*a, [0.45, 0.42, 0.18], uv[0].powi(3));
+                if with_clutter {
+                    let line = bezier(stem_base, ctrl, top, 12);
+                    let mut stem = SceneMesh::new(
+                        tube(&line, |t| stem_r * (1.0 - 0.25 * t), 6, true),
+                        Material::Stem,
+                        0,
+                        [0.2, 0.32, 0.08],
+                    );
+                    for (a, uv) in stem.albedo.iter_mut().zip(&stem.uv) {
+                        *a = mix(*a, [0.45, 0.42, 0.18], uv[0].powi(3));
+                    }
+                    clutter.push(stem);
+                    for k in 0..params.leaves_per_tiller {
+                        let frac =
+                            if k == 0 { rng_leaf.gen_range(0.62..0.8) } else { rng_leaf.gen_range(0.3..0.6) };
+                        let base = bezier(stem_base, ctrl, top, 40)[(frac * 39.0) as usize];
+                        let senescence =
+                            if k == 0 { rng_leaf.gen_range(0.0..0.25) } else { rng_leaf.gen_range(0.1..0.7) };
+                        let albedo = mix([0.075, 0.17, 0.045], [0.34, 0.29, 0.10], senescence as f32);
+                        clutter.push(leaf(
+                            base,
+                            rng_leaf.gen_range(0.0..TAU),
+                            rng_leaf.gen_range(0.6..1.3),
+                            rng_leaf.gen_range(0.12..0.22),
+                            rng_leaf.gen_range(0.009..0.016),
+                            rng_leaf.gen_range(0.6..1.8),
+                            rng_leaf.gen_range(-1.2..1.2),
+                            albedo,
+                        ));
+                    }
                 }
-                clutter.push(stem);
-                for k in 0..params.leaves_per_tiller {
-                    let frac =
-                        if k == 0 { rng_leaf.gen_range(0.62..0.8) } else { rng_leaf.gen_range(0.3..0.6) };
-                    let base = bezier(stem_base, ctrl, top, 40)[(frac * 39.0) as usize];
-                    let senescence =
-                        if k == 0 { rng_leaf.gen_range(0.0..0.25) } else { rng_leaf.gen_range(0.1..0.7) };
-                    let albedo = mix([0.075, 0.17, 0.045], [0.34, 0.29, 0.10], senescence as f32);
-                    clutter.push(leaf(
-                        base,
-                        rng_leaf.gen_range(0.0..TAU),
-                        rng_leaf.gen_range(0.6..1.3),
-                        rng_leaf.gen_range(0.12..0.22),
-                        rng_leaf.gen_range(0.009..0.016),
-                        rng_leaf.gen_range(0.6..1.8),
-                        rng_leaf.gen_range(-1.2..1.2),
-                        albedo,
-                    ));
+                if let Some((_, hi)) = surface.mesh.bounds() {
+                    mature_top = mature_top.max(hi.z);
                 }
-                let length_m = spine.arc_length();
-                let width_m = 2.0 * radii.iter().cloned().fold(0.0, f64::max);
-                let volume_m3 = surface.mesh.volume();
-                let centre = surface.mesh.solid_centroid().unwrap_or(spine.points[SPINE_POINTS / 2]);
-                heads.push(HeadTruth {
-                    id,
-                    row: r as u32 + 1,
-                    genotype: g.name.clone(),
-                    curvature: spine.curvature(),
-                    inclination_deg: spine.inclination_deg(),
-                    spine,
-                    surface,
-                    awns,
-                    length_m,
-                    width_m,
-                    volume_m3,
-                    centre,
-                });
+                let row = r as u32 + 1;
+                match night {
+                    None => {
+                        heads.push(head_truth(
+                            id,
+                            row,
+                            g,
+                            spine,
+                            surface,
+                            &radii,
+                            awns,
+                            emergence,
+                            [1.0, 1.0],
+                        ));
+                    }
+                    Some(n) => {
+                        let age = n as f64 - emergence;
+                        if age >= 0.0 {
+                            let fl = g.growth.length_fraction(age);
+                            let fw = g.growth.width_fraction(age);
+                            // The grown head: the mature spine scaled about its base by fl (same
+                            // shape, curvature and inclination), the profile's width scaled by fw.
+                            let grown =
+                                Spine { points: spine.points.iter().map(|p| top + (p - top) * fl).collect() };
+                            let (surface, radii) =
+                                head_surface(&grown, fw * width, g, warp, id, shade, spikelets);
+                            let awns = g.awn_length_cm.map(|al| {
+                                let mut rng_awns = rng_awns.clone();
+                                let (sp, al) = (spikelets as usize, 0.01 * al * fl);
+                                awns_mesh(&grown, &radii, sp, al, phi, &mut rng_awns, g.head_albedo)
+                            });
+                            heads.push(head_truth(
+                                id,
+                                row,
+                                g,
+                                grown,
+                                surface,
+                                &radii,
+                                awns,
+                                emergence,
+                                [fl, fw],
+                            ));
+                        }
+                    }
+                }
                 capsules.push(cap);
             }
             // Lower canopy: leaves of non-heading tillers and basal leaves.
-            for _ in 0..params.filler_leaves_per_row {
+            for _ in 0..if with_clutter { params.filler_leaves_per_row } else { 0 } {
                 let base = Vector3::new(
                     xc + clipped_normal(&mut rng_leaf, 0.0, 0.02, 2.5),
                     rng_leaf.gen_range(0.0..py),
@@ -523,15 +658,12 @@ impl Scene {
                 ));
             }
         }
-        let mut rng_soil = ChaCha8Rng::seed_from_u64(stream(seed, 4));
-        clutter.push(soil(px, py, &mut rng_soil));
+        if with_clutter {
+            let mut rng_soil = ChaCha8Rng::seed_from_u64(stream(seed, 4));
+            clutter.push(soil(px, py, &mut rng_soil));
+        }
 
-        let top_z = heads
-            .iter()
-            .filter_map(|h| h.surface.mesh.bounds())
-            .map(|(_, hi)| hi.z)
-            .fold(0.0, f64::max)
-            .max(0.3);
+        let top_z = mature_top.max(0.3);
         let mut rng_light = ChaCha8Rng::seed_from_u64(stream(seed, 5));
         let elev = rng_light.gen_range(40.0f64..62.0).to_radians();
         let az = rng_light.gen_range(0.0..TAU);
@@ -547,7 +679,7 @@ impl Scene {
             bounds: Bounds { min: [0.0, 0.0, 0.0], max: [px, py, (top_z + 0.02).max(0.5)] },
             rows,
         };
-        Scene { preset, seed, params, plot, genotypes, heads, clutter, lighting }
+        Scene { preset, seed, night, params, plot, genotypes, heads, clutter, lighting }
     }
 
     /// Every mesh to draw, heads first (surfaces, then awns), then clutter.
@@ -662,7 +794,7 @@ fn soil(px: f64, py: f64, rng: &mut ChaCha8Rng) -> SceneMesh {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     /// One-way ANOVA F statistic of `groups`.
@@ -763,6 +895,85 @@ mod tests {
         for p in &a {
             let p = Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
             assert!(h.surface.mesh.distance_to(&p) < 1e-6);
+        }
+    }
+
+    /// FNV-1a over the bits of everything `Scene::generate` draws: every head's truth, spine,
+    /// surface and awn meshes (vertices, normals, albedo, uv, triangles), the clutter meshes,
+    /// lighting and plot bounds.
+    pub(crate) fn scene_digest(s: &Scene) -> u64 {
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        let mut eat = |x: u64| {
+            for b in x.to_le_bytes() {
+                h ^= b as u64;
+                h = h.wrapping_mul(0x0000_0100_0000_01b3);
+            }
+        };
+        fn mesh(eat: &mut impl FnMut(u64), m: &SceneMesh) {
+            eat(m.instance as u64);
+            eat(m.pattern.to_bits() as u64);
+            eat(m.mesh.vertices.len() as u64);
+            for v in &m.mesh.vertices {
+                (0..3).for_each(|k| eat(v[k].to_bits()));
+            }
+            for n in &m.normals {
+                (0..3).for_each(|k| eat(n[k].to_bits()));
+            }
+            for a in &m.albedo {
+                a.iter().for_each(|x| eat(x.to_bits() as u64));
+            }
+            for u in &m.uv {
+                u.iter().for_each(|x| eat(x.to_bits() as u64));
+            }
+            for t in &m.mesh.triangles {
+                t.iter().for_each(|&i| eat(i as u64));
+            }
+        }
+        eat(s.heads.len() as u64);
+        for hd in &s.heads {
+            eat(hd.id as u64);
+            eat(hd.row as u64);
+            for x in [hd.length_m, hd.width_m, hd.volume_m3, hd.curvature, hd.inclination_deg] {
+                eat(x.to_bits());
+            }
+            (0..3).for_each(|k| eat(hd.centre[k].to_bits()));
+            for p in &hd.spine.points {
+                (0..3).for_each(|k| eat(p[k].to_bits()));
+            }
+            mesh(&mut eat, &hd.surface);
+            if let Some(a) = &hd.awns {
+                mesh(&mut eat, a);
+            }
+        }
+        eat(s.clutter.len() as u64);
+        for m in &s.clutter {
+            mesh(&mut eat, m);
+        }
+        let l = &s.lighting;
+        (0..3).for_each(|k| eat(l.sun_dir[k].to_bits()));
+        eat(l.canopy_top.to_bits());
+        for x in s.plot.bounds.max {
+            eat(x.to_bits());
+        }
+        h
+    }
+
+    /// `Scene::generate` (the mature plot) is bit for bit what it was before the season's growth
+    /// model: digests computed on main (0b72a86) before it was added. A change here moves
+    /// every published dataset and figure: do not update the digests lightly.
+    #[test]
+    fn generate_is_unchanged_digest() {
+        for (preset, seed, want) in [
+            (Preset::Tiny, 3, 0xafc1_601e_13bd_4a22u64),
+            (Preset::Tiny, 9, 0x6ce2_2ad5_dc50_ba47),
+            (Preset::Small, 7, 0xe7cc_84bc_1135_230d),
+            (Preset::Plot, 1, 0x0bb1_bacb_be21_ac4a),
+        ] {
+            let s = Scene::generate(preset, seed);
+            assert_eq!(s.night, None);
+            assert!(s.heads.iter().all(|h| h.growth_fraction == [1.0, 1.0]));
+            let d = scene_digest(&s);
+            assert_eq!(d, want, "{preset} seed {seed}: digest {d:#018x}");
         }
     }
 

@@ -18,6 +18,10 @@ pub struct SimInfo {
     /// Sum over views of the visible head instances.
     pub visible_instances: usize,
     pub n_points3d: usize,
+    /// The night of the season for a grown plot (`wheat3dgs_sim::Scene::generate_night`);
+    /// absent for the mature plot.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub night: Option<u32>,
     pub genotypes: Vec<GenotypeInfo>,
     pub views: Vec<ViewInfo>,
 }
@@ -32,6 +36,13 @@ pub struct GenotypeInfo {
     pub width_cm_mean: f64,
     pub width_cm_sd: f64,
     pub awned: bool,
+    /// Night (fractional) on which the genotype's first heads emerge; written for a night's
+    /// plot only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub heading_night: Option<f64>,
+    /// Time constant of head length growth, nights (width: 1.25 times this); night's plot only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub growth_tau_nights: Option<f64>,
 }
 
 /// Per view: visible instances and their mean visibility fraction.
