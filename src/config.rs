@@ -93,7 +93,8 @@ impl LoggingConfig {
     }
 }
 
-/// What the mock cameras of a simulated rig look at: `sim::Scene::generate(preset, seed)`.
+/// What the mock cameras of a simulated rig look at: `sim::Scene::generate(preset, seed)`, or
+/// one night of its season (`night`, `advance_nightly`).
 #[derive(Clone, Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SimulationConfig {
@@ -102,6 +103,25 @@ pub struct SimulationConfig {
     /// Seed of the simulated plot and its sensor noise.
     #[serde(default)]
     pub seed: u64,
+    /// The night of the simulated season the plot shows (`sim::Scene::generate_night`: heads
+    /// emerge and grow towards their plateau); absent: the mature plot.
+    #[serde(default)]
+    pub night: Option<u32>,
+    /// Every run shows the plot one night older than the run before: night = `night` (0 when
+    /// absent) + the number of runs started before it. A simulated season.
+    #[serde(default)]
+    pub advance_nightly: bool,
+}
+
+impl SimulationConfig {
+    /// The simulated night of a run that has `runs_before` runs before it; `None`: the mature
+    /// plot.
+    pub fn night_of_run(&self, runs_before: u32) -> Option<u32> {
+        match (self.night, self.advance_nightly) {
+            (n, true) => Some(n.unwrap_or(0).saturating_add(runs_before)),
+            (n, false) => n,
+        }
+    }
 }
 
 #[derive(Clone, Debug, Deserialize)]

@@ -14,6 +14,7 @@ mod daemon;
 mod detect;
 mod eval;
 mod process;
+mod season;
 mod segment;
 mod simulate;
 mod train;
@@ -78,6 +79,10 @@ enum Command {
     /// Discover and list cameras (Aravis, V4L2), test-trigger each configured camera and print the
     /// trigger-to-frame latency and the timestamp spread across cameras.
     Cameras(cameras::Args),
+    /// Per-genotype trait trajectories over the nights the daemon scanned (from its state
+    /// database): one value per night with its 95 % interval, heads per night, skipped,
+    /// degraded and jumping nights; `--report DIR` draws the growth curves.
+    Season(season::Args),
 }
 
 impl Cli {
@@ -141,6 +146,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Demo(a) => daemon::demo(a),
         Command::CheckConfig(a) => check_config::run(a),
         Command::Cameras(a) => cameras::run(a),
+        Command::Season(a) => season::run(a),
     }
 }
 

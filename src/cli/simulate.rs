@@ -20,20 +20,34 @@ pub struct Args {
     /// Seed of the plot, the images' noise and every other random draw.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// The plot on this night of its season (heads emerging and growing towards their
+    /// plateau; `gt/` is that night's truth, `gt/sim.json` records the night and each
+    /// genotype's heading night and growth time constant). Default: the mature plot.
+    #[arg(long)]
+    pub night: Option<u32>,
     /// Print the summary (dataset info and timings) as JSON.
     #[arg(long)]
     pub json: bool,
 }
 
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
-    let Args { preset, out, seed, json } = args;
-    simulate(&preset, &out, seed, json)
+    let Args { preset, out, seed, night, json } = args;
+    simulate(&preset, &out, seed, night, json)
 }
 
-fn simulate(preset: &str, out: &std::path::Path, seed: u64, json: bool) -> anyhow::Result<ExitCode> {
+fn simulate(
+    preset: &str,
+    out: &std::path::Path,
+    seed: u64,
+    night: Option<u32>,
+    json: bool,
+) -> anyhow::Result<ExitCode> {
     let preset: Preset = preset.parse().map_err(|e: wheat3dgs::sim::SimError| usage(e.to_string()))?;
-    let summary = wheat3dgs::sim::write_dataset(preset, seed, out)
-        .with_context(|| format!("simulating preset {preset} into {}", out.display()))?;
+    let summary = match night {
+        Some(n) => wheat3dgs::sim::write_dataset_night(preset, seed, n, out),
+        None => wheat3dgs::sim::write_dataset(preset, seed, out),
+    }
+    .with_context(|| format!("simulating preset {preset} into {}", out.display()))?;
     if json {
         super::print_json(&summary)?;
         return Ok(ExitCode::SUCCESS);
@@ -41,10 +55,11 @@ fn simulate(preset: &str, out: &std::path::Path, seed: u64, json: bool) -> anyho
     let i = &summary.info;
     let t = &summary.timings;
     println!(
-        "{}: preset {} seed {}: {} heads ({} seen), {} views {}x{}, {} visible head instances, {} sparse points",
+        "{}: preset {} seed {}{}: {} heads ({} seen), {} views {}x{}, {} visible head instances, {} sparse points",
         out.display(),
         i.preset,
         i.seed,
+        night.map_or(String::new(), |n| format!(" night {n}")),
         i.n_heads,
         i.heads_seen,
         i.n_views,

@@ -117,7 +117,10 @@ impl Hardware {
                     .preset
                     .parse()
                     .map_err(|e: crate::sim::SimError| HalError::invalid_config(e.to_string()))?;
-                let scene = Arc::new(Scene::generate(preset, s.seed));
+                let scene = Arc::new(match s.night_of_run(0) {
+                    Some(n) => Scene::generate_night(preset, s.seed, n),
+                    None => Scene::generate(preset, s.seed),
+                });
                 let source = Arc::new(SimFrameSource::new(scene.clone(), s.seed));
                 Some((scene, source))
             }
@@ -187,6 +190,22 @@ impl Hardware {
             }
         };
         Ok(Hardware { rig, cameras, sim, clock, cfg })
+    }
+
+    /// Shows the simulated plot on `night` (`None`: mature) from now on, if it shows another;
+    /// a no-op without a simulated plot.
+    pub fn set_sim_night(&mut self, night: Option<u32>) {
+        let Some((scene, source)) = &mut self.sim else { return };
+        if scene.night == night {
+            return;
+        }
+        let next = Arc::new(match night {
+            Some(n) => Scene::generate_night(scene.preset, scene.seed, n),
+            None => Scene::generate(scene.preset, scene.seed),
+        });
+        tracing::info!(night = ?night, heads = next.heads.len(), "simulated plot grown to its night");
+        source.set_scene(next.clone());
+        *scene = next;
     }
 
     /// Cameras currently online.

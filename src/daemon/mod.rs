@@ -373,6 +373,11 @@ async fn scan_plot_inner(ctx: &Arc<Ctx>, scan_id: &str, plot: &PlotConfig) -> Re
     }
     let writer = DatasetWriter::create(&dataset)
         .map_err(|e| DaemonError::Storage { path: dataset.clone(), msg: e.to_string() })?;
+    // A simulated season: the plot as it is on this run's night.
+    let sim_night = match &ctx.cfg.simulation {
+        Some(s) => s.night_of_run(ctx.db(|db| db.runs_before(scan_id))?),
+        None => None,
+    };
     let done: Vec<u32> = ctx.db(|db| db.positions(scan_id, plot_id))?.into_iter().map(|(p, _)| p).collect();
     let n = plot.positions.len() as u32;
     for position in 1..=n {
@@ -415,6 +420,7 @@ async fn scan_plot_inner(ctx: &Arc<Ctx>, scan_id: &str, plot: &PlotConfig) -> Re
                     return (Err(None), events);
                 }
             };
+            hw.set_sim_night(sim_night);
             let r = hw.capture_position(&plot_c, position, &writer_c, &mut events);
             let online = hw.online_count();
             (r.map(|rec| (rec, online)).map_err(Some), events)

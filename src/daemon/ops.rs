@@ -1,5 +1,6 @@
 //! Operations glue: MQTT credentials (never in the config), the Home Assistant discovery
-//! documents of the configured plots, and systemd notifications (`Type=notify`: READY, STATUS,
+//! documents of the configured plots, the seasons of the plots from the state database
+//! ([`seasons`], `wheatd season`), and systemd notifications (`Type=notify`: READY, STATUS,
 //! WATCHDOG, STOPPING; no-ops outside systemd).
 //!
 //! The password is read from `mqtt.password_file`, or else from
@@ -44,6 +45,42 @@ pub fn load_credentials(cfg: &MqttConfig) -> Result<Option<Credentials>, DaemonE
             Ok(Some(Credentials { username: u.clone(), password: pw.to_string() }))
         }
     }
+}
+
+/// The season of every plot `cfg`'s daemon has scanned (or of `plot` alone), in plot id order,
+/// read from its state database. Errors when the database does not exist (the daemon has not
+/// run with this `storage.root`) or `plot` has never been scanned.
+pub fn seasons(
+    cfg: &Config,
+    plot: Option<&str>,
+) -> Result<Vec<crate::pipeline::season::PlotSeason>, DaemonError> {
+    let path = cfg.storage.root.join("state/wheatd.sqlite");
+    if !path.exists() {
+        return Err(DaemonError::State {
+            path,
+            msg: "no state database: the daemon has not run with this storage.root".into(),
+        });
+    }
+    let db = super::state::StateDb::open(&path)?;
+    let scanned = db.scanned_plots()?;
+    let plots: Vec<String> = match plot {
+        Some(p) if scanned.iter().any(|s| s == p) => vec![p.to_string()],
+        Some(p) => {
+            return Err(DaemonError::Failed(format!(
+                "plot {p:?} has never been scanned (scanned: {})",
+                if scanned.is_empty() { "none".to_string() } else { scanned.join(", ") }
+            )))
+        }
+        None => scanned,
+    };
+    plots
+        .iter()
+        .map(|p| {
+            let nights = db.season_nights(p)?;
+            crate::pipeline::season::PlotSeason::build(&cfg.rig.id, p, &nights)
+                .map_err(|e| DaemonError::Failed(e.to_string()))
+        })
+        .collect()
 }
 
 /// The Home Assistant discovery documents of `cfg`'s rig and plots, when

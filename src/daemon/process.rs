@@ -151,11 +151,35 @@ async fn process_inner(
             ),
         )
         .with_msg_id(super::scan_event_id(&ctx.cfg.rig.id, &scan_id, &plot_id, "scan_finished"));
-    ctx.publisher.publish_summary_with_event(&summary, finished).await?;
+    match season_of(ctx, &plot_id) {
+        Some(season) => ctx.publisher.publish_night(&summary, &season, finished).await?,
+        None => ctx.publisher.publish_summary_with_event(&summary, finished).await?,
+    }
     ctx.db(|db| db.set_status(&scan_id, &plot_id, ScanStatus::Published, None))?;
     ctx.finish_scan(&scan_id, &plot_id, outcome);
     ctx.state(Phase::Idle, None, None, None, 0.0);
     Ok(())
+}
+
+/// The plot's season from the state database, this night included (its summary is stored
+/// before it is published), cut to its latest nights if the whole does not fit one message.
+/// `None` (logged) if it cannot be read: the night's summary is published without it.
+fn season_of(ctx: &Ctx, plot_id: &str) -> Option<crate::pipeline::season::PlotSeason> {
+    let nights = match ctx.db(|db| db.season_nights(plot_id)) {
+        Ok(n) => n,
+        Err(e) => {
+            tracing::warn!(error = %e, "season not published");
+            return None;
+        }
+    };
+    match crate::pipeline::season::PlotSeason::build(&ctx.cfg.rig.id, plot_id, &nights) {
+        // Room for the outbox's own limit with a margin.
+        Ok(s) => Some(s.latest_within(crate::publish::MAX_PAYLOAD_BYTES - 4096)),
+        Err(e) => {
+            tracing::warn!(error = %e, "season not published");
+            None
+        }
+    }
 }
 
 /// The processing the daemon runs: [`crate::pipeline::process`] (detection, training, 3D

@@ -396,6 +396,107 @@ impl StateDb {
         rows.into_iter().map(|r| self.finish_row(r)).collect()
     }
 
+    /// Runs started before `scan_id` (all runs if it is not recorded).
+    pub fn runs_before(&self, scan_id: &str) -> Result<u32, DaemonError> {
+        self.conn
+            .query_row(
+                "SELECT count(*) FROM runs WHERE started_at < coalesce((SELECT started_at FROM runs WHERE scan_id = ?1), '9999')
+                 OR (started_at = (SELECT started_at FROM runs WHERE scan_id = ?1) AND scan_id < ?1)",
+                params![scan_id],
+                |r| r.get(0),
+            )
+            .map_err(|e| self.err("cannot read runs", e))
+    }
+
+    /// The plot ids with at least one plot scan, sorted.
+    pub fn scanned_plots(&self) -> Result<Vec<String>, DaemonError> {
+        let mut st = self
+            .conn
+            .prepare("SELECT DISTINCT plot_id FROM plot_scans ORDER BY plot_id")
+            .map_err(|e| self.err("cannot read plot scans", e))?;
+        let rows = st
+            .query_map([], |r| r.get(0))
+            .map_err(|e| self.err("cannot read plot scans", e))?
+            .collect::<rusqlite::Result<Vec<String>>>()
+            .map_err(|e| self.err("cannot read plot scans", e))?;
+        Ok(rows)
+    }
+
+    /// The nights of `plot_id`'s season (`wheatd season`, the `season` topic): every run that
+    /// asked for the plot, from the one that first scanned it on, with its summary or the
+    /// reason it has none. Runs still in progress for the plot (capturing, processing, or
+    /// not reached yet in a run that has not finished) are left out: they are not a night yet.
+    pub fn season_nights(
+        &self,
+        plot_id: &str,
+    ) -> Result<Vec<crate::pipeline::season::NightInput>, DaemonError> {
+        use crate::pipeline::season::{NightInput, NightResult};
+        let first: Option<String> = self
+            .conn
+            .query_row(
+                "SELECT min(r.started_at) FROM runs r JOIN plot_scans p ON p.scan_id = r.scan_id WHERE p.plot_id = ?1",
+                params![plot_id],
+                |r| r.get(0),
+            )
+            .map_err(|e| self.err("cannot read runs", e))?;
+        let Some(first) = first else { return Ok(Vec::new()) };
+        let mut st = self
+            .conn
+            .prepare(
+                "SELECT r.scan_id, r.trigger, r.started_at, r.finished_at IS NOT NULL, r.plots,
+                        p.status, p.error, p.summary
+                 FROM runs r LEFT JOIN plot_scans p ON p.scan_id = r.scan_id AND p.plot_id = ?1
+                 WHERE r.started_at >= ?2 ORDER BY r.started_at, r.scan_id",
+            )
+            .map_err(|e| self.err("cannot read runs", e))?;
+        type Raw =
+            (String, String, String, bool, Option<String>, Option<String>, Option<String>, Option<String>);
+        let rows = st
+            .query_map(params![plot_id, first], |r| {
+                Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?, r.get(4)?, r.get(5)?, r.get(6)?, r.get(7)?))
+            })
+            .map_err(|e| self.err("cannot read runs", e))?
+            .collect::<rusqlite::Result<Vec<Raw>>>()
+            .map_err(|e| self.err("cannot read runs", e))?;
+        let mut out = Vec::new();
+        for (scan_id, trigger, started_at, finished, plots, status, error, summary) in rows {
+            let asked = match plots.as_deref().map(serde_json::from_str::<Vec<String>>) {
+                None => true,
+                Some(Ok(p)) => p.iter().any(|p| p == plot_id),
+                Some(Err(_)) => true,
+            };
+            if !asked {
+                continue;
+            }
+            let started_at =
+                time::OffsetDateTime::parse(&started_at, &time::format_description::well_known::Rfc3339)
+                    .map_err(|e| DaemonError::State {
+                        path: self.path.clone(),
+                        msg: format!("run {scan_id}: started_at {started_at:?}: {e}"),
+                    })?;
+            let status = status.as_deref().and_then(ScanStatus::parse);
+            let result =
+                match (status, summary) {
+                    (Some(ScanStatus::Processed | ScanStatus::Published), Some(json)) => {
+                        match crate::publish::PlotSummary::from_json(json.as_bytes()) {
+                            Ok(s) => NightResult::Measured(Box::new(s)),
+                            Err(e) => NightResult::Skipped(format!("its stored summary is unreadable: {e}")),
+                        }
+                    }
+                    (Some(s @ (ScanStatus::Failed | ScanStatus::Refused)), _) => NightResult::Skipped(
+                        format!("{}: {}", s.as_str(), error.unwrap_or_else(|| "no reason recorded".into())),
+                    ),
+                    (Some(_), _) => continue,
+                    (None, _) if !finished => continue,
+                    (None, _) => NightResult::Skipped(
+                        "not scanned (the night window closed or the run was cut short)".into(),
+                    ),
+                };
+            out.push(NightInput { scan_id, started_at, trigger, result });
+        }
+        Ok(out)
+    }
+
     /// Commits a captured position (its frames are on disk).
     pub fn commit_position<T: Serialize>(
         &self,

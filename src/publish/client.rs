@@ -50,6 +50,7 @@ use super::outbox::{Message, Outbox, MAX_PAYLOAD_BYTES};
 use super::payload::{kinds, EventPayload, PlotSummary, Severity, StatePayload, StatsPayload};
 use super::topics::{Status, Topics};
 use crate::config::MqttConfig;
+use crate::pipeline::season::PlotSeason;
 
 /// Largest `mqtt.max_command_bytes`.
 pub const MAX_COMMAND_BYTES_LIMIT: usize = 16 * 1024 * 1024;
@@ -210,8 +211,14 @@ pub struct Link {
 }
 
 enum Request {
-    /// A summary and, stored in the same transaction, the recorded event that goes with it.
-    Summary(Box<PlotSummary>, Option<Box<EventPayload>>, oneshot::Sender<Result<()>>),
+    /// A summary and, stored in the same transaction, the plot's season and the recorded event
+    /// that go with it.
+    Summary(
+        Box<PlotSummary>,
+        Option<Box<PlotSeason>>,
+        Option<Box<EventPayload>>,
+        oneshot::Sender<Result<()>>,
+    ),
     Event(EventPayload),
     /// A recorded event whose sender waits until it is on disk.
     Record(Box<EventPayload>, oneshot::Sender<Result<()>>),
@@ -290,14 +297,33 @@ impl Publisher {
     /// it (retained, QoS 1) as soon as the broker is reachable, and again after every reconnect
     /// until the broker acknowledges it.
     pub async fn publish_summary(&self, summary: &PlotSummary) -> Result<()> {
-        self.request(|tx| Request::Summary(Box::new(summary.clone()), None, tx)).await
+        self.request(|tx| Request::Summary(Box::new(summary.clone()), None, None, tx)).await
     }
 
     /// [`publish_summary`](Self::publish_summary) with a recorded event (the scan's
     /// `scan_finished`) stored in the same outbox transaction: a crash leaves both waiting or
     /// neither, so the night's record cannot lose the event while keeping the summary.
     pub async fn publish_summary_with_event(&self, summary: &PlotSummary, event: EventPayload) -> Result<()> {
-        self.request(|tx| Request::Summary(Box::new(summary.clone()), Some(Box::new(event)), tx)).await
+        self.request(|tx| Request::Summary(Box::new(summary.clone()), None, Some(Box::new(event)), tx)).await
+    }
+
+    /// [`publish_summary_with_event`](Self::publish_summary_with_event) with the plot's updated
+    /// season (retained on `plot/<plot_id>/season`) in the same outbox transaction.
+    pub async fn publish_night(
+        &self,
+        summary: &PlotSummary,
+        season: &PlotSeason,
+        event: EventPayload,
+    ) -> Result<()> {
+        self.request(|tx| {
+            Request::Summary(
+                Box::new(summary.clone()),
+                Some(Box::new(season.clone())),
+                Some(Box::new(event)),
+                tx,
+            )
+        })
+        .await
     }
 
     /// Stores a recorded event ([`kinds::RECORDED`]) in the outbox and returns once it is on
@@ -569,8 +595,8 @@ impl Worker {
 
     fn on_request(&mut self, req: Request) {
         match req {
-            Request::Summary(summary, event, reply) => {
-                let r = self.store_summary(&summary, event.map(|e| *e));
+            Request::Summary(summary, season, event, reply) => {
+                let r = self.store_summary(&summary, season.as_deref(), event.map(|e| *e));
                 if r.is_ok() {
                     self.refresh_outbox_len();
                 }
@@ -622,11 +648,23 @@ impl Worker {
     }
 
     /// Stores a summary and the recorded event that goes with it in one transaction.
-    fn store_summary(&mut self, summary: &PlotSummary, event: Option<EventPayload>) -> Result<()> {
+    fn store_summary(
+        &mut self,
+        summary: &PlotSummary,
+        season: Option<&PlotSeason>,
+        event: Option<EventPayload>,
+    ) -> Result<()> {
         let topic = self.topics.summary(&summary.plot_id)?;
         let payload = summary.to_json();
         let mut rows =
             vec![Message { msg_id: &summary.msg_id, topic: &topic, payload: &payload, retain: true }];
+        let season = match season {
+            Some(s) => Some((s.msg_id.as_str(), self.topics.season(&s.plot_id)?, s.to_json())),
+            None => None,
+        };
+        if let Some((id, topic, json)) = &season {
+            rows.push(Message { msg_id: id, topic, payload: json, retain: true });
+        }
         let stored_event = event.map(|mut e| {
             let id = self.event_msg_id(&mut e);
             (id, e.to_json())

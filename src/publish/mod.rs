@@ -34,7 +34,7 @@ pub use client::{Credentials, Link, Publisher, PublisherOptions};
 pub use command::ScanCommand;
 pub use error::{PublishError, Result};
 pub use homeassistant::{Discovery, DiscoveryPlot};
-pub use outbox::{Outbox, OutboxEntry};
+pub use outbox::{Outbox, OutboxEntry, MAX_PAYLOAD_BYTES};
 pub use payload::{
     EventPayload, LastScan, Phase, PlotSummary, Quality, RowTraits, ScanOutcome, Severity, StatePayload,
     StatsPayload, SummaryInput, TraitStats, SUMMARY_SCHEMA,

@@ -7,6 +7,7 @@
 //! | `status`                   | 1   | yes      | `online` / `stopped`; last will `offline` |
 //! | `state`                    | 1   | yes      | [`StatePayload`](super::StatePayload) JSON |
 //! | `plot/<plot_id>/summary`   | 1   | yes      | [`PlotSummary`](super::PlotSummary) JSON   |
+//! | `plot/<plot_id>/season`    | 1   | yes      | [`PlotSeason`](crate::pipeline::season::PlotSeason) JSON |
 //! | `stats`                    | 1   | no       | [`StatsPayload`](super::StatsPayload) JSON |
 //! | `events`                   | 1   | no       | [`EventPayload`](super::EventPayload) JSON |
 //! | `cmd/scan`                 | 1   | —        | subscribed: [`ScanCommand`](super::ScanCommand) JSON |
@@ -132,6 +133,13 @@ impl Topics {
     pub fn summary(&self, plot_id: &str) -> Result<String> {
         check_id("plot id", plot_id)?;
         Ok(self.join(&format!("plot/{plot_id}/summary")))
+    }
+
+    /// `plot/<plot_id>/season`: the retained season of the plot
+    /// ([`PlotSeason`](crate::pipeline::season::PlotSeason)).
+    pub fn season(&self, plot_id: &str) -> Result<String> {
+        check_id("plot id", plot_id)?;
+        Ok(self.join(&format!("plot/{plot_id}/season")))
     }
 
     /// Filter matching the summaries of every plot (for subscribers): `plot/+/summary`.

@@ -32,6 +32,7 @@ pub mod config;
 pub mod manifest;
 pub mod metrics;
 pub mod report;
+pub mod season;
 pub mod summary;
 
 pub use config::{PipelineConfig, SplatBackend, DEFAULT_HEAD_WEIGHT};

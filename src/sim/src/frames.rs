@@ -4,7 +4,9 @@
 //! a frame, it renders camera NN of the simulated rig head at the rig position the application
 //! last reported ([`SimFrameSource::set_rig_position`], normally the measured position of the
 //! rig's arrival). Frames are the same pixels `write_dataset` writes for that view and seed
-//! when the rig stands exactly at the nominal position; a ROI crops, Mono8 converts.
+//! when the rig stands exactly at the nominal position; a ROI crops, Mono8 converts. A
+//! simulated season swaps the scene between nights ([`SimFrameSource::set_scene`]): the rig
+//! is the same, the plot has grown.
 
 use std::sync::{Arc, Mutex};
 
@@ -19,8 +21,8 @@ use wheat3dgs_core::geometry::{view_name, View};
 /// Renders mock-camera frames from a simulated scene.
 #[derive(Debug)]
 pub struct SimFrameSource {
-    scene: Arc<Scene>,
-    shadow: SharedShadow,
+    /// The scene and its sun's shadow map (swapped together).
+    scene: Mutex<(Arc<Scene>, SharedShadow)>,
     preset: Preset,
     seed: u64,
     state: Mutex<RigState>,
@@ -41,7 +43,24 @@ impl SimFrameSource {
         let shadow = Renderer::new(&scene).shadow();
         let preset = scene.preset;
         let position = rig::rig_positions(&scene.plot)[0];
-        Self { scene, shadow, preset, seed, state: Mutex::new(RigState { position, position_index: 1 }) }
+        Self {
+            scene: Mutex::new((scene, shadow)),
+            preset,
+            seed,
+            state: Mutex::new(RigState { position, position_index: 1 }),
+        }
+    }
+
+    /// The scene frames are rendered from now.
+    pub fn scene(&self) -> Arc<Scene> {
+        self.scene.lock().unwrap_or_else(|e| e.into_inner()).0.clone()
+    }
+
+    /// Renders later frames from `scene` (another night of the same plot: same preset and
+    /// layout). The rig position is kept.
+    pub fn set_scene(&self, scene: Arc<Scene>) {
+        let shadow = Renderer::new(&scene).shadow();
+        *self.scene.lock().unwrap_or_else(|e| e.into_inner()) = (scene, shadow);
     }
 
     /// The mock camera id of rig camera `number` (1-based): `c01` .. `c12`.
@@ -52,7 +71,7 @@ impl SimFrameSource {
     /// Moves the simulated rig head (plot frame, metres); later frames are rendered from there.
     pub fn set_rig_position(&self, position: [f64; 3]) {
         let p = Vector3::from(position);
-        let nominal = rig::rig_positions(&self.scene.plot);
+        let nominal = rig::rig_positions(&self.scene().plot);
         let index = (0..nominal.len())
             .min_by(|&a, &b| (nominal[a] - p).norm().total_cmp(&(nominal[b] - p).norm()))
             .map_or(1, |i| i as u32 + 1);
@@ -96,7 +115,8 @@ impl FrameSource for SimFrameSource {
                 roi.width, roi.height, roi.x, roi.y, k.width, k.height
             )));
         }
-        let renderer = Renderer::with_shadow(&self.scene, self.shadow.clone());
+        let (scene, shadow) = self.scene.lock().unwrap_or_else(|e| e.into_inner()).clone();
+        let renderer = Renderer::with_shadow(&scene, shadow);
         let frame = FrameData::from_rgb_image(renderer.render(&view, self.seed).rgb);
         let frame = if (roi.x, roi.y, roi.width, roi.height) == (0, 0, k.width, k.height) {
             frame
@@ -179,6 +199,23 @@ mod tests {
             .render("c01", &req(Roi { x: 150, y: 0, width: 20, height: 4 }, PixelFormat::Rgb8))
             .unwrap_err();
         assert_eq!(err.kind(), ErrorKind::InvalidConfig);
+    }
+
+    #[test]
+    fn a_new_night_is_rendered_once_the_scene_is_swapped() {
+        let scene = Arc::new(Scene::generate_night(Preset::Tiny, 4, 1));
+        let source = Arc::new(SimFrameSource::new(scene.clone(), 4));
+        let mut cam = camera(source.clone(), 5, MockCameraFaults::default());
+        let views = rig::views(Preset::Tiny, &scene.plot);
+        let view = views.iter().find(|v| v.name == "p1_c05").unwrap();
+        let before = grab(&mut cam).unwrap();
+        assert!(before.image.data == render(&scene, view, 4).rgb.into_raw());
+        let later = Arc::new(Scene::generate_night(Preset::Tiny, 4, 12));
+        source.set_scene(later.clone());
+        assert_eq!(source.scene().night, Some(12));
+        let after = grab(&mut cam).unwrap();
+        assert!(after.image.data == render(&later, view, 4).rgb.into_raw(), "frame of night 12");
+        assert!(after.image.data != before.image.data, "the plot grew between nights 1 and 12");
     }
 
     #[test]

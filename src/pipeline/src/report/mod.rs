@@ -20,6 +20,7 @@
 //! of the result folder (DESIGN.md §4) and the dataset.
 
 pub mod plots;
+pub mod season;
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;

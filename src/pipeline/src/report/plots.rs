@@ -412,6 +412,128 @@ pub fn heldout_png(
     write_png(path, img.as_raw(), img.width(), img.height())
 }
 
+/// Colours of the genotypes in the season figure (Tableau 10).
+const PALETTE: [RGBColor; 10] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
+    RGBColor(188, 189, 34),
+    RGBColor(23, 190, 207),
+];
+
+/// The growth curves of a plot's season: one panel per trait, per genotype its nightly means
+/// joined by a line within the band of their 95 % intervals; `jump` nights as a black cross,
+/// `degraded` nights as a hollow ring, `skipped` nights as a grey vertical line; a legend names
+/// the genotypes. Returns the PNG bytes.
+pub fn season_png(path: &Path, season: &crate::season::PlotSeason) -> Result<Vec<u8>, ReportError> {
+    use crate::season::Flag;
+    canvas(path, 1500, 520, |root| {
+        let (top, body) = root.split_vertically(60);
+        let title = format!("Season of plot {}: mean per night with its 95 % interval", season.plot_id);
+        top.draw_text(&title, &(FONT, 18).into_text_style(&top), (12, 6)).map_err(draw_err)?;
+        let style = (FONT, 14).into_text_style(&top);
+        let mut x = 12;
+        for (i, r) in season.rows.iter().enumerate() {
+            let c = PALETTE[i % PALETTE.len()];
+            top.draw(&PathElement::new(vec![(x, 41), (x + 22, 41)], c.stroke_width(3))).map_err(draw_err)?;
+            let label = fit(&row_label(r.row, &BTreeMap::from([(r.row, r.genotype.clone())])), 24);
+            top.draw_text(&label, &style, (x + 28, 34)).map_err(draw_err)?;
+            let (w, _) = top.estimate_text_size(&label, &style).map_err(draw_err)?;
+            x += 28 + i32::try_from(w).unwrap_or(150) + 24;
+        }
+        top.draw_text(
+            "×: jump (likely fault)   ○: degraded night   grey line: skipped night",
+            &(FONT, 13).into_text_style(&top).color(&BLACK.mix(0.7)),
+            (x + 12, 35),
+        )
+        .map_err(draw_err)?;
+        let nights: Vec<u32> = season.nights.iter().map(|n| n.night).collect();
+        let (x0, x1) = match (nights.first(), nights.last()) {
+            (Some(&a), Some(&b)) => (f64::from(a) - 0.5, f64::from(b) + 0.5),
+            _ => (0.5, 1.5),
+        };
+        for (area, t) in body.split_evenly((1, 3)).iter().zip(Trait::ALL) {
+            let values = season.rows.iter().flat_map(|r| {
+                r.points(t)
+                    .iter()
+                    .flat_map(|p| [p.mean, p.ci95.map(|c| c[0]), p.ci95.map(|c| c[1])].into_iter().flatten())
+            });
+            let Some((lo, hi)) = range(values) else {
+                area.draw_text(
+                    &format!("{}: nothing measured", unit(t)),
+                    &(FONT, 16).into_text_style(area),
+                    (20, 40),
+                )
+                .map_err(draw_err)?;
+                continue;
+            };
+            let mut chart = ChartBuilder::on(area)
+                .margin(10)
+                .x_label_area_size(40)
+                .y_label_area_size(55)
+                .build_cartesian_2d(x0..x1, lo..hi)
+                .map_err(draw_err)?;
+            let n = nights.len();
+            chart
+                .configure_mesh()
+                .x_labels(n.clamp(2, 12))
+                .x_label_formatter(&|x: &f64| {
+                    if (x - x.round()).abs() < 1e-6 {
+                        format!("{}", x.round())
+                    } else {
+                        String::new()
+                    }
+                })
+                .x_desc("night")
+                .y_desc(unit(t))
+                .label_style((FONT, 13))
+                .axis_desc_style((FONT, 14))
+                .draw()
+                .map_err(draw_err)?;
+            for night in season.nights.iter().filter(|n| n.flags.contains(&Flag::Skipped)) {
+                let x = f64::from(night.night);
+                chart
+                    .draw_series([PathElement::new(vec![(x, lo), (x, hi)], BLACK.mix(0.25).stroke_width(2))])
+                    .map_err(draw_err)?;
+            }
+            for (i, r) in season.rows.iter().enumerate() {
+                let c = PALETTE[i % PALETTE.len()];
+                let pts = r.points(t);
+                // The band: upper edge forward, lower edge back, over runs of nights with an interval.
+                for run in pts.split(|p| p.ci95.is_none()).filter(|run| run.len() >= 2) {
+                    let mut poly: Vec<(f64, f64)> =
+                        run.iter().filter_map(|p| p.ci95.map(|c| (f64::from(p.night), c[1]))).collect();
+                    poly.extend(run.iter().rev().filter_map(|p| p.ci95.map(|c| (f64::from(p.night), c[0]))));
+                    chart.draw_series([Polygon::new(poly, c.mix(0.15).filled())]).map_err(draw_err)?;
+                }
+                let line: Vec<(f64, f64)> = pts
+                    .iter()
+                    .filter(|p| !p.flags.contains(&Flag::Jump))
+                    .filter_map(|p| p.mean.map(|m| (f64::from(p.night), m)))
+                    .collect();
+                chart.draw_series([PathElement::new(line.clone(), c.stroke_width(2))]).map_err(draw_err)?;
+                chart.draw_series(line.iter().map(|&p| Circle::new(p, 3, c.filled()))).map_err(draw_err)?;
+                for p in pts {
+                    let Some(m) = p.mean else { continue };
+                    let at = (f64::from(p.night), m);
+                    if p.flags.contains(&Flag::Jump) {
+                        chart.draw_series([Cross::new(at, 6, BLACK.stroke_width(2))]).map_err(draw_err)?;
+                    }
+                    if p.flags.contains(&Flag::Degraded) {
+                        chart.draw_series([Circle::new(at, 7, c.stroke_width(2))]).map_err(draw_err)?;
+                    }
+                }
+            }
+        }
+        Ok(())
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
