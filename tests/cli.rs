@@ -288,12 +288,7 @@ fn a_closed_stdout_ends_a_command_quietly_not_with_a_panic() {
         .unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!err.contains("panicked") && !err.contains("Broken pipe"), "{err}");
-    assert_eq!(o.status.signal(), Some(libc_sigpipe()), "{:?}: {err}", o.status);
-}
-
-/// SIGPIPE's number on Linux.
-fn libc_sigpipe() -> i32 {
-    13
+    assert_eq!(o.status.signal(), Some(libc::SIGPIPE), "{:?}: {err}", o.status);
 }
 
 /// `scripts/gpu-bench.sh` (issue 19) end to end with this build's binary, on a small scene and

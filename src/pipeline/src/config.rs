@@ -125,17 +125,14 @@ impl PipelineConfig {
                 "expected 0 (the default rule) or an interval >= 2, found 1",
             ));
         }
-        if !(self.downscale.is_finite() && self.downscale >= 1.0) {
-            v.push(ConfigIssue::new(
-                "downscale",
-                format!("expected a factor >= 1 (1 = full resolution), found {}", self.downscale),
-            ));
+        // The rules are Resolution::new's, checked one key at a time.
+        if let Err(e) = wheat3dgs_core::geometry::Resolution::new(self.downscale, None) {
+            v.push(ConfigIssue::new("downscale", format!("{e} (1 = full resolution)")));
         }
-        if (1..16).contains(&self.max_resolution) {
-            v.push(ConfigIssue::new(
-                "max_resolution",
-                format!("expected 0 (no limit) or at least 16 pixels, found {}", self.max_resolution),
-            ));
+        if self.max_resolution > 0 {
+            if let Err(e) = wheat3dgs_core::geometry::Resolution::new(1.0, Some(self.max_resolution)) {
+                v.push(ConfigIssue::new("max_resolution", format!("{e} (0 = no limit)")));
+            }
         }
         v.extend(self.traits.validate().into_iter().map(|i| i.under("traits")));
         v.extend(self.perceive.validate().into_iter().map(|i| i.under("perceive")));

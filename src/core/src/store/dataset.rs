@@ -305,7 +305,7 @@ impl Dataset {
 
     /// The camera of `view` at its own (full) resolution; `views` hold the working ones.
     pub fn native_intrinsics(&self, view: &str) -> Option<Intrinsics> {
-        self.views.iter().position(|v| v.name == view).map(|i| self.native[i])
+        self.cameras(view).ok().map(|(_, native)| native)
     }
 
     /// Whether any view is worked below its own resolution.
@@ -486,7 +486,9 @@ impl Dataset {
     /// The working and the native camera of `view`.
     fn cameras(&self, view: &str) -> Result<(Intrinsics, Intrinsics)> {
         let i = self.views.iter().position(|v| v.name == view).ok_or_else(|| self.no_view(view))?;
-        Ok((self.views[i].intrinsics, self.native[i]))
+        // `native` is built beside `views`; a view without one is at its own resolution.
+        let native = self.native.get(i).copied().unwrap_or(self.views[i].intrinsics);
+        Ok((self.views[i].intrinsics, native))
     }
 
     /// Path of the image of view `view` (`images/<NAME>`; `images/<view>.png` for a name the
