@@ -12,7 +12,8 @@
 //! product, as length x width²). On one night of each season (not the first) every head of the
 //! plot is read `f` times its size, f in {0.65, 0.8, 1.25, 1.5} (a fogged lens, a focus or
 //! calibration fault, merged heads). Detection rate: faulty (row, trait) points flagged; false
-//! alarms: good points flagged, per point judged.
+//! alarms: good points flagged, per point judged; and the same per night (the night's own
+//! `jump` flag).
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -63,6 +64,7 @@ fn main() {
             let mut faulty = [0usize; 3];
             let mut alarms = [0usize; 3];
             let mut judged = [0usize; 3];
+            let (mut nights_found, mut night_alarms, mut nights_good) = (0usize, 0usize, 0usize);
             for (s, season_scenes) in scenes.iter().enumerate() {
                 let mut rng = ChaCha8Rng::seed_from_u64(1000 + s as u64);
                 let bad = rng.gen_range(1..nights);
@@ -82,6 +84,15 @@ fn main() {
                     })
                     .collect();
                 let season = PlotSeason::build("rig", "p", &inputs).expect("valid ids");
+                for n in &season.nights {
+                    let jump = n.flags.contains(&Flag::Jump);
+                    if n.night == bad + 1 {
+                        nights_found += usize::from(jump);
+                    } else {
+                        nights_good += 1;
+                        night_alarms += usize::from(jump);
+                    }
+                }
                 for (k, t) in Trait::ALL.into_iter().enumerate() {
                     for r in &season.rows {
                         for p in r.points(t) {
@@ -114,6 +125,17 @@ fn main() {
                     100.0 * alarms[k] as f64 / judged[k].max(1) as f64
                 );
             }
+            println!(
+                "{:<7} {:<6} nights  {:>4}/{:<4} {:>5.1} %   {:>4}/{:<5} {:>5.2} %",
+                preset.to_string(),
+                factor,
+                nights_found,
+                seeds,
+                100.0 * nights_found as f64 / f64::from(seeds),
+                night_alarms,
+                nights_good,
+                100.0 * night_alarms as f64 / nights_good.max(1) as f64
+            );
         }
     }
 }

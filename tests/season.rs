@@ -118,6 +118,11 @@ fn the_season_of_exact_measurements_is_the_true_trajectory_and_a_fault_is_flagge
                 }
             }
         }
+        assert!(faulty.nights[7].flags.contains(&Flag::Jump), "{preset}: the faulty night itself is flagged");
+        assert!(
+            season.nights.iter().all(|n| !n.flags.contains(&Flag::Jump)),
+            "{preset}: no night flagged on the truth"
+        );
         let measured_rows = faulty.rows.iter().filter(|r| r.length_cm[7].n_heads >= 3).count();
         assert!(
             flagged >= measured_rows.min(faulty.rows.len()) * 2 / 3,

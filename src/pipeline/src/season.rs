@@ -32,8 +32,9 @@
 //!   heads are compared ([`SAME_POPULATION`]: heads emerge at a fraction of their final size,
 //!   so many new heads lower a row's mean without any fault); the first night is not judged.
 //!   Found worst first, one at a time, each jump left out of the judging of the others; a
-//!   series needs [`JUMP_MIN_NIGHTS`] measured nights. A night whose head count jumps so is
-//!   flagged in [`SeasonNight::flags`] (count se: its square root).
+//!   series needs [`JUMP_MIN_NIGHTS`] measured nights. A night whose head count jumps so (count
+//!   se: its square root), or on which at least half the rows measured (two or more) jump, is
+//!   flagged in [`SeasonNight::flags`]: one fault moves every row.
 
 use serde::{Deserialize, Serialize};
 use statrs::distribution::{ContinuousCDF, StudentsT};
@@ -111,7 +112,8 @@ pub struct SeasonNight {
     pub n_heads: Option<usize>,
     /// Why the night is skipped or degraded.
     pub reasons: Vec<String>,
-    /// `skipped`, `degraded`, and `jump` when the head count departs from the season's curve.
+    /// `skipped`, `degraded`, and `jump` when the head count jumps or at least half the rows
+    /// measured (two or more) jump that night.
     pub flags: Vec<Flag>,
 }
 
@@ -502,6 +504,19 @@ impl PlotSeason {
                 for (rank, (r, _)) in measured.into_iter().enumerate() {
                     rows[r].points_mut(t)[k].rank = Some(rank as u32 + 1);
                 }
+            }
+        }
+
+        // A night on which at least half the rows measured (and two or more) jump is itself a
+        // jump: one fault of the capture or processing moves every row.
+        for (k, night) in season_nights.iter_mut().enumerate() {
+            let measured = rows.iter().filter(|r| r.length_cm[k].mean.is_some()).count();
+            let jumping = rows
+                .iter()
+                .filter(|r| Trait::ALL.iter().any(|&t| r.points(t)[k].flags.contains(&Flag::Jump)))
+                .count();
+            if jumping >= 2 && 2 * jumping >= measured && !night.flags.contains(&Flag::Jump) {
+                night.flags.push(Flag::Jump);
             }
         }
 
