@@ -48,6 +48,30 @@ pub struct MockCameraFaults {
     /// After a reconnect, drop off again after another `disconnect_after_frames` frames.
     /// Default false (one disconnect only).
     pub disconnect_repeat: bool,
+    /// Probability in [0, 1] that a delivered frame is out of focus (Gaussian blur of
+    /// `blur_sigma_px`). Default 0.
+    pub blur_rate: f64,
+    /// Standard deviation of the blur, pixels (0 < sigma <= 50). Default 2.
+    pub blur_sigma_px: f64,
+    /// Probability in [0, 1] that a delivered frame is overexposed (values times
+    /// `overexpose_gain`, clipped at 255). Default 0.
+    pub overexpose_rate: f64,
+    /// Gain of an overexposed frame (> 1, <= 100). Default 4.
+    pub overexpose_gain: f64,
+    /// Probability in [0, 1] that a delivered frame is underexposed (values times
+    /// `underexpose_gain`). Default 0.
+    pub underexpose_rate: f64,
+    /// Gain of an underexposed frame (in (0, 1)). Default 0.1.
+    pub underexpose_gain: f64,
+    /// Probability in [0, 1] that the canopy moved in the wind before a delivered frame: the
+    /// picture is displaced by `wind_shift_px` in a random direction against what a still scene
+    /// gives, so two frames of a burst disagree. Default 0.
+    pub wind_rate: f64,
+    /// Displacement of a windy frame, pixels (0 < shift <= 100). Default 2.
+    pub wind_shift_px: f64,
+    /// The picture faults above strike only the camera's first this many frames (by sequence
+    /// number); default: every frame.
+    pub image_fault_frames: Option<u64>,
     /// Seed of the fault generator (mixed with the camera id). Default 0.
     pub seed: u64,
 }
@@ -61,6 +85,15 @@ impl Default for MockCameraFaults {
             disconnect_after_frames: None,
             reconnect_after_ms: None,
             disconnect_repeat: false,
+            blur_rate: 0.0,
+            blur_sigma_px: 2.0,
+            overexpose_rate: 0.0,
+            overexpose_gain: 4.0,
+            underexpose_rate: 0.0,
+            underexpose_gain: 0.1,
+            wind_rate: 0.0,
+            wind_shift_px: 2.0,
+            image_fault_frames: None,
             seed: 0,
         }
     }
@@ -72,6 +105,34 @@ impl MockCameraFaults {
         let mut issues = Vec::new();
         check_rate(&mut issues, "timeout_rate", self.timeout_rate);
         check_rate(&mut issues, "corrupt_rate", self.corrupt_rate);
+        check_rate(&mut issues, "blur_rate", self.blur_rate);
+        check_rate(&mut issues, "overexpose_rate", self.overexpose_rate);
+        check_rate(&mut issues, "underexpose_rate", self.underexpose_rate);
+        check_rate(&mut issues, "wind_rate", self.wind_rate);
+        if !(self.blur_sigma_px > 0.0 && self.blur_sigma_px <= 50.0) {
+            issues.push(ConfigIssue::new(
+                "blur_sigma_px",
+                format!("must be in (0, 50] pixels, found {}", self.blur_sigma_px),
+            ));
+        }
+        if !(self.overexpose_gain > 1.0 && self.overexpose_gain <= 100.0) {
+            issues.push(ConfigIssue::new(
+                "overexpose_gain",
+                format!("must be in (1, 100], found {}", self.overexpose_gain),
+            ));
+        }
+        if !(self.underexpose_gain > 0.0 && self.underexpose_gain < 1.0) {
+            issues.push(ConfigIssue::new(
+                "underexpose_gain",
+                format!("must be in (0, 1), found {}", self.underexpose_gain),
+            ));
+        }
+        if !(self.wind_shift_px > 0.0 && self.wind_shift_px <= 100.0) {
+            issues.push(ConfigIssue::new(
+                "wind_shift_px",
+                format!("must be in (0, 100] pixels, found {}", self.wind_shift_px),
+            ));
+        }
         if self.disconnect_after_frames.is_none() {
             if let Some(ms) = self.reconnect_after_ms {
                 issues.push(ConfigIssue::new(
@@ -223,6 +284,39 @@ mod tests {
         let keys: Vec<&str> = issues.iter().map(|i| i.path.as_str()).collect();
         assert_eq!(keys, ["timeout_rate", "corrupt_rate", "reconnect_after_ms", "disconnect_repeat"]);
         assert_eq!(issues[0].message, "must be a probability in [0, 1], found 1.5");
+        let picture = MockCameraFaults {
+            blur_rate: 2.0,
+            blur_sigma_px: 0.0,
+            overexpose_rate: -1.0,
+            overexpose_gain: 0.5,
+            underexpose_rate: f64::NAN,
+            underexpose_gain: 1.0,
+            wind_rate: 1.1,
+            wind_shift_px: f64::INFINITY,
+            ..Default::default()
+        };
+        let keys: Vec<String> = picture.validate().into_iter().map(|i| i.path).collect();
+        assert_eq!(
+            keys,
+            [
+                "blur_rate",
+                "overexpose_rate",
+                "underexpose_rate",
+                "wind_rate",
+                "blur_sigma_px",
+                "overexpose_gain",
+                "underexpose_gain",
+                "wind_shift_px"
+            ]
+        );
+        let f: MockCameraFaults =
+            toml::from_str("blur_rate = 1.0\nblur_sigma_px = 3.5\nwind_rate = 0.25\nimage_fault_frames = 2")
+                .expect("picture faults");
+        assert_eq!(
+            (f.blur_rate, f.blur_sigma_px, f.wind_rate, f.image_fault_frames),
+            (1.0, 3.5, 0.25, Some(2))
+        );
+        assert!(f.validate().is_empty());
         for edge in [0.0, 1.0] {
             let ok = MockCameraFaults { timeout_rate: edge, corrupt_rate: edge, ..Default::default() };
             assert!(ok.validate().is_empty(), "rate {edge} is valid");

@@ -24,6 +24,8 @@ pub use camera::{
 pub use clock::{Clock, ManualClock, SystemClock};
 pub use error::{ConfigIssue, ErrorKind, HalError};
 pub use faults::{CorruptKind, MockCameraFaults, MockRigConfig};
-pub use mock::{CameraCall, FrameRequest, FrameSource, MockCamera, MockRig, RigCall, TestPattern};
+pub use mock::{
+    CameraCall, FrameRequest, FrameSource, InjectedFaults, MockCamera, MockRig, RigCall, TestPattern,
+};
 pub use replay::{dataset_views, parse_view_name, ReplayCamera, ReplayView};
 pub use rig::{Arrival, MoveRequest, Rig, RigInfo};

@@ -1,7 +1,8 @@
 //! The mock camera: implements [`Camera`] over a [`FrameSource`] (the application's renderer),
 //! simulates exposure time on the [`Clock`], injects the faults of [`MockCameraFaults`]
-//! (lost frames, corrupt frames, disconnects and reconnects), counts [`StreamStats`] and
-//! records every call as a [`CameraCall`].
+//! (lost frames, corrupt frames, disconnects and reconnects, and the picture faults of
+//! [`super::image_faults`]: blur, over/underexposure, wind), counts [`StreamStats`] and
+//! records every call as a [`CameraCall`] and every picture fault as an [`InjectedFaults`].
 //!
 //! What it does not do: hardware-line triggering (`arm(TriggerMode::Hardware { .. })` is
 //! `NotSupported`; its [`CameraInfo::trigger_lines`] is empty).
@@ -22,6 +23,10 @@ use crate::camera::{
 use crate::clock::Clock;
 use crate::error::HalError;
 use crate::faults::{device_rng, CorruptKind, MockCameraFaults};
+use crate::mock::image_faults;
+
+/// Mixed into the seed of the picture-fault stream.
+const IMAGE_STREAM: u64 = 0x9e37_79b9_7f4a_7c15;
 
 /// What a [`FrameSource`] is asked to render: one exposure of one camera.
 #[derive(Clone, Debug, PartialEq)]
@@ -114,6 +119,28 @@ pub enum CameraCall {
     },
 }
 
+/// The picture faults injected into one delivered frame (see [`MockCamera::injected`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct InjectedFaults {
+    /// Sequence number of the frame.
+    pub sequence: u64,
+    /// Blurred by `blur_sigma_px`.
+    pub blur: bool,
+    /// Gain `overexpose_gain` applied.
+    pub overexposed: bool,
+    /// Gain `underexpose_gain` applied (not when overexposed too).
+    pub underexposed: bool,
+    /// Displacement `(dx, dy)` of the picture, pixels, when the wind moved the canopy.
+    pub wind: Option<(f64, f64)>,
+}
+
+impl InjectedFaults {
+    /// Whether any fault struck the frame.
+    pub fn any(&self) -> bool {
+        self.blur || self.overexposed || self.underexposed || self.wind.is_some()
+    }
+}
+
 /// A simulated camera; see the module docs.
 pub struct MockCamera {
     info: CameraInfo,
@@ -123,6 +150,10 @@ pub struct MockCamera {
     clock: Arc<dyn Clock>,
     faults: MockCameraFaults,
     rng: ChaCha8Rng,
+    /// Draws of the picture faults: a stream of its own, so adding them left the outcomes of
+    /// the link faults of every existing seed unchanged.
+    image_rng: ChaCha8Rng,
+    injected: Vec<InjectedFaults>,
     opened_at: Duration,
     armed: Option<TriggerMode>,
     pending: VecDeque<FrameRequest>,
@@ -198,6 +229,7 @@ impl MockCamera {
         };
         let roi = info.check_config(&config)?;
         let rng = device_rng(faults.seed, &info.id);
+        let image_rng = device_rng(faults.seed ^ IMAGE_STREAM, &info.id);
         let now = clock.now();
         let missing = faults.disconnect_after_frames == Some(0);
         Ok(MockCamera {
@@ -207,6 +239,8 @@ impl MockCamera {
             source,
             clock,
             rng,
+            image_rng,
+            injected: Vec::new(),
             opened_at: now,
             armed: None,
             pending: VecDeque::new(),
@@ -228,6 +262,47 @@ impl MockCamera {
     /// The calls made so far, clearing the record.
     pub fn take_calls(&mut self) -> Vec<CameraCall> {
         std::mem::take(&mut self.calls)
+    }
+
+    /// The picture faults injected so far, one entry per delivered frame that had any, oldest
+    /// first.
+    pub fn injected(&self) -> &[InjectedFaults] {
+        &self.injected
+    }
+
+    /// Draws the picture faults of frame `sequence` (five draws per delivered frame, whatever
+    /// the rates, so outcomes depend only on seed and frame order) and applies them: wind, then
+    /// blur, then exposure.
+    fn inject_picture_faults(&mut self, sequence: u64, image: &mut FrameData) {
+        let f = &self.faults;
+        let u: [f64; 5] = std::array::from_fn(|_| self.image_rng.gen::<f64>());
+        if f.image_fault_frames.is_some_and(|n| sequence >= n) {
+            return;
+        }
+        let angle = u[4] * std::f64::consts::TAU;
+        let hit = InjectedFaults {
+            sequence,
+            blur: u[0] < f.blur_rate,
+            overexposed: u[1] < f.overexpose_rate,
+            underexposed: u[1] >= f.overexpose_rate && u[2] < f.underexpose_rate,
+            wind: (u[3] < f.wind_rate)
+                .then(|| (f.wind_shift_px * angle.cos(), f.wind_shift_px * angle.sin())),
+        };
+        if !hit.any() {
+            return;
+        }
+        if let Some((dx, dy)) = hit.wind {
+            image_faults::shift(image, dx, dy);
+        }
+        if hit.blur {
+            image_faults::blur(image, f.blur_sigma_px);
+        }
+        if hit.overexposed {
+            image_faults::gain(image, f.overexpose_gain);
+        } else if hit.underexposed {
+            image_faults::gain(image, f.underexpose_gain);
+        }
+        self.injected.push(hit);
     }
 
     /// The fault settings.
@@ -422,6 +497,7 @@ impl Camera for MockCamera {
             )));
         }
         let mut image = self.render(&request)?;
+        self.inject_picture_faults(request.sequence, &mut image);
         let checksum = payload_checksum(&image.data);
         if corrupt {
             let len = image.data.len();
@@ -699,6 +775,97 @@ mod tests {
         assert_eq!(cam.stats().frames_delivered, n);
         // Every flipped frame is detected, so `bad` ~ Binomial(2000, 0.3): sd = 20.5; accept 5 sd.
         assert!(bad.abs_diff(600) <= 103, "{bad} corrupt frames");
+    }
+
+    /// Triggers and grabs `n` frames of a 16x12 test pattern; their payloads.
+    fn pictures(faults: MockCameraFaults, n: usize) -> (Vec<Vec<u8>>, Vec<InjectedFaults>) {
+        let clock = Arc::new(ManualClock::new(T0));
+        let mut cam =
+            MockCamera::new(MockCamera::default_info("c03", 16, 12), Arc::new(TestPattern), faults, clock)
+                .expect("camera");
+        cam.arm(TriggerMode::Software).expect("arm");
+        let frames = (0..n)
+            .map(|_| {
+                cam.trigger().expect("trigger");
+                let f = cam.grab(TIMEOUT).expect("frame");
+                f.verify().expect("picture faults keep the checksum right");
+                f.image.data
+            })
+            .collect();
+        (frames, cam.injected().to_vec())
+    }
+
+    #[test]
+    fn picture_faults_are_deterministic_by_seed_and_near_their_rates() {
+        let faults = |seed| MockCameraFaults {
+            blur_rate: 0.3,
+            overexpose_rate: 0.1,
+            underexpose_rate: 0.1,
+            wind_rate: 0.2,
+            seed,
+            ..Default::default()
+        };
+        let n = 400;
+        let (a, ia) = pictures(faults(5), n);
+        let (b, ib) = pictures(faults(5), n);
+        let (_, ic) = pictures(faults(6), n);
+        assert_eq!(a, b, "same seed, same pictures");
+        assert_eq!(ia, ib);
+        assert_ne!(ia, ic, "another seed, other faults");
+        let count = |f: fn(&InjectedFaults) -> bool| ia.iter().filter(|i| f(i)).count();
+        // Binomial(400, p): accept 5 sd.
+        assert!(count(|i| i.blur).abs_diff(120) <= 46, "{}", count(|i| i.blur));
+        assert!(count(|i| i.wind.is_some()).abs_diff(80) <= 40);
+        assert!(count(|i| i.overexposed).abs_diff(40) <= 30);
+        assert!(count(|i| i.underexposed).abs_diff(36) <= 30);
+        assert!(ia.iter().all(|i| !(i.overexposed && i.underexposed)));
+        for i in &ia {
+            if let Some((dx, dy)) = i.wind {
+                assert!(((dx * dx + dy * dy).sqrt() - 2.0).abs() < 1e-9);
+            }
+        }
+        // Clean frames are the test pattern itself.
+        let (clean, none) = pictures(MockCameraFaults::default(), n);
+        assert!(none.is_empty());
+        for (s, frame) in clean.iter().enumerate() {
+            if !ia.iter().any(|i| i.sequence == s as u64) {
+                assert_eq!(&a[s], frame, "frame {s} has no fault");
+            } else {
+                assert_ne!(&a[s], frame, "frame {s} has one");
+            }
+        }
+        // Link-fault outcomes of a seed do not depend on the picture faults.
+        let link =
+            |blur_rate| MockCameraFaults { timeout_rate: 0.3, blur_rate, seed: 2, ..Default::default() };
+        let (mut x, _) = armed("c01", link(0.0));
+        let (mut y, _) = armed("c01", link(0.5));
+        assert_eq!(run(&mut x, 200), run(&mut y, 200));
+    }
+
+    #[test]
+    fn picture_faults_limited_to_the_first_frames_and_their_effects() {
+        let faults = MockCameraFaults {
+            blur_rate: 1.0,
+            underexpose_rate: 1.0,
+            image_fault_frames: Some(2),
+            ..Default::default()
+        };
+        let (frames, injected) = pictures(faults, 4);
+        assert_eq!(injected.iter().map(|i| i.sequence).collect::<Vec<_>>(), [0, 1]);
+        assert!(injected.iter().all(|i| i.blur && i.underexposed && !i.overexposed && i.wind.is_none()));
+        let (clean, _) = pictures(MockCameraFaults::default(), 4);
+        assert_eq!(frames[2..], clean[2..]);
+        // Underexposed: at most a tenth of the brightest value, plus rounding.
+        let max = |d: &[u8]| d.iter().copied().max().unwrap_or(0);
+        assert!(u32::from(max(&frames[0])) <= u32::from(max(&clean[0])) / 10 + 1);
+        let over = MockCameraFaults { overexpose_rate: 1.0, ..Default::default() };
+        let (bright, _) = pictures(over, 1);
+        let want: Vec<u8> = clean[0].iter().map(|&v| (u32::from(v) * 4).min(255) as u8).collect();
+        assert_eq!(bright[0], want, "gain 4, clipped at 255");
+        let windy = MockCameraFaults { wind_rate: 1.0, wind_shift_px: 3.0, ..Default::default() };
+        let (moved, inj) = pictures(windy, 2);
+        assert!(inj.len() == 2 && inj[0].wind != inj[1].wind);
+        assert_ne!(moved[0], clean[0]);
     }
 
     #[test]

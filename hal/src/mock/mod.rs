@@ -4,7 +4,8 @@
 //! faults of [`crate::faults`], and record the calls made to them so tests can assert them.
 
 pub mod camera;
+pub mod image_faults;
 pub mod rig;
 
-pub use camera::{CameraCall, FrameRequest, FrameSource, MockCamera, TestPattern};
+pub use camera::{CameraCall, FrameRequest, FrameSource, InjectedFaults, MockCamera, TestPattern};
 pub use rig::{MockRig, RigCall};
