@@ -272,6 +272,106 @@ pub struct CaptureConfig {
     pub reconnect_max_s: f64,
     /// Upper bound of one whole position capture (arm, trigger, all grabs and retries), seconds.
     pub position_timeout_s: f64,
+    /// The capture quality gate (`[capture.quality]`).
+    pub quality: QualityConfig,
+}
+
+/// `[capture.quality]`: the quality gate run on every frame after each position's capture,
+/// before the rig moves on (`daemon::gate` measures, `daemon::capture` re-shoots). A frame that
+/// fails is re-shot at the same position up to `max_retries` times; one that still fails is
+/// left out of the dataset (kept under `rejected/` of the scan folder) and the plot is marked
+/// degraded.
+///
+/// The defaults pass every clean frame the simulator renders for `tiny` and `small` (seeds 1-4,
+/// all 36 views each, measured by `examples/gate_figures.rs`) with a margin: the lowest focus
+/// ratio against the median of the cameras fired together was 0.53 (default
+/// `min_focus_ratio_cameras` 0.3, x1.8 below); clipped pixels at most 0 % (limit 2 %); dark pixels
+/// at most 0.3 % (limit 20 %, x60); burst motion exactly 0 px (limit 0.5 px).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct QualityConfig {
+    /// Run the gate (default true). Off: one frame per camera and no checks, as before.
+    pub enabled: bool,
+    /// Re-shoots of a failing camera at the same position (default 2; at most 10).
+    pub max_retries: u32,
+    /// A frame fails as blurred when its focus (variance of the Laplacian over the variance of
+    /// the luma) is below this
+    /// fraction of the camera's own reference: the median of its passing frames at the same
+    /// plot and position in the last `reference_scans` scans (default 0.5).
+    pub min_focus_ratio: f64,
+    /// Without an own reference (a camera's first scan of a plot), below this fraction of the
+    /// median focus of the cameras fired together (default 0.3: cameras see different parts
+    /// of the plot, so their focus differs more than one camera's between nights).
+    pub min_focus_ratio_cameras: f64,
+    /// A frame fails as overexposed above this fraction of pixels with a channel at 255
+    /// (default 0.02).
+    pub max_clipped_fraction: f64,
+    /// A frame fails as underexposed above this fraction of pixels with every channel <= 16
+    /// (default 0.2).
+    pub max_dark_fraction: f64,
+    /// A frame fails for wind above this RMS motion, in pixels, between the two frames of its
+    /// burst (default 0.5).
+    pub max_motion_px: f64,
+    /// Time between the two frames of each camera's burst, milliseconds (default 50).
+    pub burst_interval_ms: u64,
+    /// Scans of a plot whose passing frames make a camera's own focus reference (default 5).
+    pub reference_scans: u32,
+}
+
+impl Default for QualityConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            max_retries: 2,
+            min_focus_ratio: 0.5,
+            min_focus_ratio_cameras: 0.3,
+            max_clipped_fraction: 0.02,
+            max_dark_fraction: 0.2,
+            max_motion_px: 0.5,
+            burst_interval_ms: 50,
+            reference_scans: 5,
+        }
+    }
+}
+
+impl QualityConfig {
+    /// Every problem, keys relative to `[capture.quality]`.
+    pub fn validate(&self) -> Vec<ConfigIssue> {
+        let mut issues = Vec::new();
+        if self.max_retries > 10 {
+            issues
+                .push(ConfigIssue::new("max_retries", format!("must be 0..=10, found {}", self.max_retries)));
+        }
+        for (key, v) in [
+            ("min_focus_ratio", self.min_focus_ratio),
+            ("min_focus_ratio_cameras", self.min_focus_ratio_cameras),
+            ("max_clipped_fraction", self.max_clipped_fraction),
+            ("max_dark_fraction", self.max_dark_fraction),
+        ] {
+            if !(0.0..=1.0).contains(&v) {
+                issues.push(ConfigIssue::new(key, format!("must be a fraction in [0, 1], found {v}")));
+            }
+        }
+        if !(self.max_motion_px.is_finite() && self.max_motion_px > 0.0) {
+            issues.push(ConfigIssue::new(
+                "max_motion_px",
+                format!("must be > 0 pixels, found {}", self.max_motion_px),
+            ));
+        }
+        if self.burst_interval_ms > 10_000 {
+            issues.push(ConfigIssue::new(
+                "burst_interval_ms",
+                format!("must be at most 10000 ms, found {}", self.burst_interval_ms),
+            ));
+        }
+        if self.reference_scans == 0 || self.reference_scans > 100 {
+            issues.push(ConfigIssue::new(
+                "reference_scans",
+                format!("must be 1..=100, found {}", self.reference_scans),
+            ));
+        }
+        issues
+    }
 }
 
 impl CaptureConfig {
@@ -299,6 +399,7 @@ impl Default for CaptureConfig {
             reconnect_min_s: 1.0,
             reconnect_max_s: 60.0,
             position_timeout_s: 120.0,
+            quality: QualityConfig::default(),
         }
     }
 }
@@ -571,6 +672,9 @@ impl Config {
         let c = &self.capture;
         for i in c.camera_config().validate() {
             push(format!("capture.{}", i.path), i.message);
+        }
+        for i in c.quality.validate() {
+            push(format!("capture.quality.{}", i.path), i.message);
         }
         if c.timeout_ms == 0 {
             push("capture.timeout_ms".into(), "must be > 0".into());

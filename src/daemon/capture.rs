@@ -1,13 +1,18 @@
 //! The rig and its cameras as the daemon drives them: opening them from the config
 //! ([`Hardware::open`]), camera supervision (online/offline, paced reconnects) and the capture
 //! of one rig position ([`Hardware::capture_position`]): move, settle, arm, fire all cameras
-//! together, collect every frame with a timeout and retries, write the images atomically.
+//! together, collect every frame with a timeout and retries, run the quality gate
+//! ([`super::gate`]: each camera shoots a burst of two frames, the first is judged; a failing
+//! camera is re-shot at the same position up to `capture.quality.max_retries` times, and one
+//! that still fails is left out of the dataset, its last frame kept under `rejected/`), write
+//! the images atomically.
 //!
 //! Everything here is blocking (the HAL is synchronous); the daemon calls it from
 //! `spawn_blocking` under an outer timeout, and every HAL wait has its own timeout.
 
+use std::collections::BTreeMap;
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 use wheat3dgs_hal::{
@@ -15,7 +20,8 @@ use wheat3dgs_hal::{
     SystemClock, TestPattern, TriggerMode,
 };
 
-use crate::config::{CameraBackend, Config, MotionBackend, PlotConfig};
+use super::gate::{self, FocusReference, FrameMetrics, ReferenceKind};
+use crate::config::{CameraBackend, Config, MotionBackend, PlotConfig, QualityConfig};
 use crate::geometry::{view_name, View};
 use crate::publish::{EventPayload, Severity};
 use crate::sim::{Preset, Scene, SimFrameSource};
@@ -85,6 +91,103 @@ pub struct PositionRecord {
     pub trigger_spread_ms: f64,
     pub frames: Vec<FrameMeta>,
     pub cameras_missing: Vec<u32>,
+    /// The quality gate's decisions (absent when `capture.quality.enabled` is false, and in
+    /// records stored before the gate existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gate: Option<PositionGate>,
+}
+
+/// The quality gate at one position, as stored in `capture.json` and the state database.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PositionGate {
+    /// The thresholds in force (`[capture.quality]`).
+    pub thresholds: QualityConfig,
+    /// One per camera that delivered a frame, by camera number.
+    pub decisions: Vec<GateDecision>,
+    /// Cameras whose frames still failed after the re-shoots: not in the dataset.
+    pub rejected: Vec<u32>,
+    /// Wall time the gate added to the position: burst partners, metrics and re-shoots, ms.
+    pub gate_ms: f64,
+    /// Of which the metrics alone, ms.
+    pub metrics_ms: f64,
+}
+
+/// The gate's verdict on one camera at one position.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GateDecision {
+    pub camera: u32,
+    pub view: String,
+    pub passed: bool,
+    /// Shots judged (1 without re-shoots).
+    pub attempts: u32,
+    /// The focus reference of the last shot.
+    pub reference: Option<FocusReference>,
+    /// Every shot, in order: its metrics and why it failed (empty: passed).
+    pub shots: Vec<GateShot>,
+}
+
+impl GateDecision {
+    /// The reasons of the last shot (empty for a passing camera).
+    pub fn reasons(&self) -> &[String] {
+        self.shots.last().map_or(&[], |s| s.reasons.as_slice())
+    }
+}
+
+/// One judged shot of a camera.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GateShot {
+    pub metrics: FrameMetrics,
+    pub reasons: Vec<String>,
+}
+
+/// What the daemon gives the gate of one position.
+#[derive(Clone, Debug, Default)]
+pub struct GateInput {
+    /// Per camera number, its own focus reference at this plot and position
+    /// ([`own_focus_references`] of earlier scans).
+    pub own_focus: BTreeMap<u32, f64>,
+    /// No re-shoot starts at or after this reading of the hardware clock (the night window's end).
+    pub retry_deadline: Option<Duration>,
+}
+
+/// Every frame the quality gate rejected in `records`, by position and camera.
+pub fn frames_rejected(records: &[PositionRecord]) -> Vec<crate::pipeline::summary::RejectedFrame> {
+    let mut out: Vec<_> = records
+        .iter()
+        .flat_map(|r| {
+            r.gate.iter().flat_map(move |g| {
+                g.decisions.iter().filter(|d| !d.passed).map(move |d| {
+                    crate::pipeline::summary::RejectedFrame {
+                        view: d.view.clone(),
+                        camera: d.camera,
+                        position: r.position,
+                        attempts: d.attempts,
+                        reasons: d.reasons().to_vec(),
+                    }
+                })
+            })
+        })
+        .collect();
+    out.sort_by_key(|f| (f.position, f.camera));
+    out
+}
+
+/// Per camera, the median focus of its passing frames in `records` (the same plot and position
+/// in earlier scans, newest first), over at most `scans` of them.
+pub fn own_focus_references(records: &[PositionRecord], scans: usize) -> BTreeMap<u32, f64> {
+    let mut values: BTreeMap<u32, Vec<f64>> = BTreeMap::new();
+    for r in records {
+        let Some(g) = &r.gate else { continue };
+        for d in g.decisions.iter().filter(|d| d.passed) {
+            let v = values.entry(d.camera).or_default();
+            if v.len() < scans {
+                if let Some(shot) = d.shots.last() {
+                    v.push(shot.metrics.focus);
+                }
+            }
+        }
+    }
+    values.into_iter().filter_map(|(c, v)| gate::median(&v).map(|m| (c, m))).collect()
 }
 
 /// Why a position could not be captured.
@@ -92,8 +195,15 @@ pub struct PositionRecord {
 pub enum CaptureError {
     #[error("rig: {0}")]
     Rig(HalError),
-    #[error("only {delivered} of {total} cameras delivered a frame at position {position}, at least {min} needed (capture.min_cameras); missing: {missing:?}")]
-    TooFewCameras { position: u32, delivered: usize, total: usize, min: u32, missing: Vec<u32> },
+    #[error("only {delivered} of {total} cameras delivered a usable frame at position {position}, at least {min} needed (capture.min_cameras); missing: {missing:?}, rejected by the quality gate: {rejected:?}")]
+    TooFewCameras {
+        position: u32,
+        delivered: usize,
+        total: usize,
+        min: u32,
+        missing: Vec<u32>,
+        rejected: Vec<u32>,
+    },
     #[error(transparent)]
     Store(#[from] crate::store::error::StoreError),
 }
@@ -262,12 +372,17 @@ impl Hardware {
     }
 
     /// Captures rig position `position` (1-based) of `plot` into `writer`: images
-    /// `images/p<position>_c<NN>.png`. Events (retries, lost cameras) are appended to `events`.
+    /// `images/p<position>_c<NN>.png` of the frames that pass the quality gate (re-shooting
+    /// failing cameras while `capture.quality.max_retries`, half of
+    /// `capture.position_timeout_s` and `gate_input.retry_deadline` allow), the last frame of a
+    /// camera that never passed under `rejected/`. Events (retries, re-shoots, lost cameras)
+    /// are appended to `events`.
     pub fn capture_position(
         &mut self,
         plot: &PlotConfig,
         position: u32,
         writer: &DatasetWriter,
+        gate_input: &GateInput,
         events: &mut Vec<EventPayload>,
     ) -> Result<PositionRecord, CaptureError> {
         let cfg = self.cfg.clone();
@@ -298,22 +413,188 @@ impl Hardware {
         self.reconnect_due(events);
         self.arm_all(events);
 
-        // Fire every armed camera together.
+        let armed: Vec<usize> =
+            (0..self.cameras.len()).filter(|&i| self.cameras[i].online && self.cameras[i].armed).collect();
         let triggered = self.clock.now();
-        let mut fired = Vec::new();
-        for i in 0..self.cameras.len() {
-            if !(self.cameras[i].online && self.cameras[i].armed) {
-                continue;
+        let q = cfg.capture.quality.clone();
+        let position_budget = secs(cfg.capture.position_timeout_s / 2.0);
+        let mut frames: Vec<FrameMeta> = Vec::new();
+        let mut first_round_ns: Vec<u64> = Vec::new();
+        let mut decisions: BTreeMap<usize, GateDecision> = BTreeMap::new();
+        let mut cameras_focus: Option<f64> = None;
+        let (mut gate_time, mut metrics_time) = (Duration::ZERO, Duration::ZERO);
+        let mut round = armed;
+        let mut attempt = 1u32;
+        loop {
+            let shots = self.shoot(&round, position, events);
+            if attempt == 1 {
+                first_round_ns = shots.iter().map(|s| unix_ns(s.1.host_timestamp)).collect();
             }
+            if !q.enabled {
+                for (i, frame, grabs, rgb) in shots {
+                    frames.push(self.keep(i, position, &frame, grabs, &rgb, writer)?);
+                }
+                break;
+            }
+            let t_gate = Instant::now();
+            // The second frame of every camera's burst.
+            self.clock.sleep(Duration::from_millis(q.burst_interval_ms));
+            let ids: Vec<usize> = shots.iter().map(|s| s.0).collect();
+            let mut partners = self.burst_partners(&ids, position);
+            let t_metrics = Instant::now();
+            let metrics: Vec<FrameMetrics> = std::thread::scope(|scope| {
+                let handles: Vec<_> = shots
+                    .iter()
+                    .map(|(i, _, _, rgb)| {
+                        let partner = partners.remove(i);
+                        scope.spawn(move || gate::frame_metrics(rgb, partner.as_ref()))
+                    })
+                    .collect();
+                handles
+                    .into_iter()
+                    .map(|h| {
+                        h.join().unwrap_or(FrameMetrics {
+                            focus: 0.0,
+                            noise_dn: 0.0,
+                            clipped: 0.0,
+                            dark: 0.0,
+                            motion_px: None,
+                        })
+                    })
+                    .collect()
+            });
+            metrics_time += t_metrics.elapsed();
+            if cameras_focus.is_none() {
+                let f: Vec<f64> = metrics.iter().map(|m| m.focus).collect();
+                cameras_focus = gate::median(&f);
+            }
+            let mut failing = Vec::new();
+            for ((i, frame, grabs, rgb), m) in shots.into_iter().zip(metrics) {
+                let number = self.cameras[i].number;
+                let reference = match gate_input.own_focus.get(&number) {
+                    Some(&focus) => Some(FocusReference { kind: ReferenceKind::Own, focus }),
+                    None => cameras_focus.map(|focus| FocusReference { kind: ReferenceKind::Cameras, focus }),
+                };
+                let reasons = gate::judge(&m, reference, &q);
+                let d = decisions.entry(i).or_insert_with(|| GateDecision {
+                    camera: number,
+                    view: view_name(position, number),
+                    passed: false,
+                    attempts: 0,
+                    reference,
+                    shots: Vec::new(),
+                });
+                d.attempts += 1;
+                d.reference = reference;
+                let passed = reasons.is_empty();
+                d.passed = passed;
+                d.shots.push(GateShot { metrics: m, reasons });
+                if passed {
+                    frames.push(self.keep(i, position, &frame, grabs, &rgb, writer)?);
+                } else {
+                    failing.push((i, rgb));
+                }
+            }
+            gate_time += t_gate.elapsed();
+            if failing.is_empty() {
+                break;
+            }
+            let now = self.clock.now();
+            let out_of_time = now.saturating_sub(triggered) >= position_budget
+                || gate_input.retry_deadline.is_some_and(|d| now >= d);
+            if attempt > q.max_retries || out_of_time {
+                for (i, rgb) in &failing {
+                    let d = &decisions[i];
+                    let path = writer.root().join("rejected").join(format!("{}.png", d.view));
+                    if let Err(e) = write_png(&path, rgb) {
+                        tracing::warn!(error = %e, "cannot keep the rejected frame");
+                    }
+                    let why = if out_of_time && attempt <= q.max_retries {
+                        " (no time left to re-shoot: capture.position_timeout_s or the night window)"
+                    } else {
+                        ""
+                    };
+                    tracing::warn!(position, camera = d.camera, reasons = ?d.reasons(), attempts = d.attempts, "frame rejected by the quality gate{why}");
+                }
+                break;
+            }
+            for (i, _) in &failing {
+                let d = &decisions[i];
+                let msg = format!(
+                    "camera {} at position {position} failed the quality gate ({}); re-shooting (attempt {} of {})",
+                    d.camera,
+                    d.reasons().join("; "),
+                    attempt + 1,
+                    q.max_retries + 1
+                );
+                tracing::info!("{msg}");
+                events.push(EventPayload::new("retry", Severity::Info, msg));
+            }
+            round = failing.into_iter().map(|(i, _)| i).collect();
+            attempt += 1;
+        }
+
+        frames.sort_by_key(|f| f.camera);
+        let delivered: Vec<u32> = frames.iter().map(|f| f.camera).collect();
+        let decisions: Vec<GateDecision> = decisions.into_values().collect();
+        let rejected: Vec<u32> = decisions.iter().filter(|d| !d.passed).map(|d| d.camera).collect();
+        let missing: Vec<u32> = self
+            .cameras
+            .iter()
+            .map(|c| c.number)
+            .filter(|n| !delivered.contains(n) && !rejected.contains(n))
+            .collect();
+        if frames.len() < cfg.capture.min_cameras as usize {
+            return Err(CaptureError::TooFewCameras {
+                position,
+                delivered: frames.len(),
+                total: self.cameras.len(),
+                min: cfg.capture.min_cameras,
+                missing,
+                rejected,
+            });
+        }
+        let (lo, hi) = first_round_ns.iter().fold((u64::MAX, 0u64), |(lo, hi), &t| (lo.min(t), hi.max(t)));
+        let spread_ms = if first_round_ns.is_empty() { 0.0 } else { (hi - lo) as f64 / 1e6 };
+        let gate = q.enabled.then(|| PositionGate {
+            thresholds: q.clone(),
+            decisions,
+            rejected,
+            gate_ms: gate_time.as_secs_f64() * 1e3,
+            metrics_ms: metrics_time.as_secs_f64() * 1e3,
+        });
+        Ok(PositionRecord {
+            position,
+            target_m: target,
+            arrival_m: arrival.position_m,
+            arrival_error_m: arrival.error_m,
+            triggered_ns: unix_ns(triggered),
+            trigger_spread_ms: spread_ms,
+            frames,
+            cameras_missing: missing,
+            gate,
+        })
+    }
+
+    /// Fires cameras `which` together and collects their frames in parallel (one thread per
+    /// camera); each grab has its timeout, each retry re-triggers that camera alone. Failures
+    /// go to the cameras' supervision; the frames that arrived come back as
+    /// (camera index, frame, grabs needed, RGB picture).
+    fn shoot(
+        &mut self,
+        which: &[usize],
+        position: u32,
+        events: &mut Vec<EventPayload>,
+    ) -> Vec<(usize, Frame, u32, image::RgbImage)> {
+        let mut fired = Vec::new();
+        for &i in which {
             match self.cameras[i].camera.trigger() {
                 Ok(()) => fired.push(i),
                 Err(e) => self.note_failure(i, &e, events),
             }
         }
-        // Collect in parallel (one thread per camera); each grab has its timeout, each retry
-        // re-triggers that camera alone.
-        let timeout = Duration::from_millis(cfg.capture.timeout_ms);
-        let retries = cfg.capture.retries;
+        let timeout = Duration::from_millis(self.cfg.capture.timeout_ms);
+        let retries = self.cfg.capture.retries;
         let results: Vec<(usize, Result<(Frame, u32), HalError>, Vec<String>)> =
             std::thread::scope(|scope| {
                 let mut handles = Vec::new();
@@ -348,74 +629,112 @@ impl Hardware {
                 }
                 handles.into_iter().filter_map(|h| h.join().ok()).collect()
             });
-
-        let mut frames = Vec::new();
-        let cam_cfg = cfg.capture.camera_config();
+        let mut out = Vec::new();
         for (i, r, notes) in results {
             for n in notes {
                 tracing::warn!(position, "{n}");
                 events.push(EventPayload::new("retry", Severity::Info, n));
             }
             match r {
-                Ok((frame, attempts)) => {
-                    let number = self.cameras[i].number;
-                    let name = view_name(position, number);
-                    let rgb = match frame.image.to_rgb_image() {
-                        Ok(rgb) => rgb,
-                        Err(e) => {
-                            self.note_failure(i, &e, events);
-                            continue;
-                        }
-                    };
-                    writer.write_image(&name, &rgb)?;
-                    self.cameras[i].last_frame_at = self.clock.now();
-                    self.cameras[i].last_error = None;
-                    frames.push(FrameMeta {
-                        camera: number,
-                        view: name,
-                        sequence: frame.sequence,
-                        host_ns: unix_ns(frame.host_timestamp),
-                        device_ns: frame.device_timestamp_ns,
-                        checksum: frame.checksum,
-                        exposure_us: cam_cfg.exposure_us,
-                        gain_db: cam_cfg.gain_db,
-                        attempts,
-                    });
-                }
+                Ok((frame, grabs)) => match frame.image.to_rgb_image() {
+                    Ok(rgb) => {
+                        self.cameras[i].last_frame_at = self.clock.now();
+                        self.cameras[i].last_error = None;
+                        out.push((i, frame, grabs, rgb));
+                    }
+                    Err(e) => self.note_failure(i, &e, events),
+                },
                 Err(e) => {
                     tracing::warn!(position, camera = self.cameras[i].number, error = %e, "no frame");
                     self.note_failure(i, &e, events);
                 }
             }
         }
-        frames.sort_by_key(|f| f.camera);
-        let delivered: Vec<u32> = frames.iter().map(|f| f.camera).collect();
-        let missing: Vec<u32> =
-            self.cameras.iter().map(|c| c.number).filter(|n| !delivered.contains(n)).collect();
-        if frames.len() < cfg.capture.min_cameras as usize {
-            return Err(CaptureError::TooFewCameras {
-                position,
-                delivered: frames.len(),
-                total: self.cameras.len(),
-                min: cfg.capture.min_cameras,
-                missing,
-            });
-        }
-        let (lo, hi) =
-            frames.iter().fold((u64::MAX, 0u64), |(lo, hi), f| (lo.min(f.host_ns), hi.max(f.host_ns)));
-        let spread_ms = if frames.is_empty() { 0.0 } else { (hi - lo) as f64 / 1e6 };
-        let record = PositionRecord {
-            position,
-            target_m: target,
-            arrival_m: arrival.position_m,
-            arrival_error_m: arrival.error_m,
-            triggered_ns: unix_ns(triggered),
-            trigger_spread_ms: spread_ms,
-            frames,
-            cameras_missing: missing,
-        };
-        Ok(record)
+        out.sort_by_key(|s| s.0);
+        out
     }
+
+    /// The second frame of each camera's burst: one trigger and one grab each, in parallel.
+    /// A camera whose partner does not arrive is judged without motion (logged, not a failure:
+    /// the frame itself arrived).
+    fn burst_partners(&mut self, which: &[usize], position: u32) -> BTreeMap<usize, image::RgbImage> {
+        let timeout = Duration::from_millis(self.cfg.capture.timeout_ms);
+        let mut fired = Vec::new();
+        for &i in which {
+            match self.cameras[i].camera.trigger() {
+                Ok(()) => fired.push(i),
+                Err(e) => {
+                    tracing::warn!(position, camera = self.cameras[i].number, error = %e, "burst partner not triggered")
+                }
+            }
+        }
+        std::thread::scope(|scope| {
+            let handles: Vec<_> = self
+                .cameras
+                .iter_mut()
+                .enumerate()
+                .filter(|(i, _)| fired.contains(i))
+                .map(|(i, slot)| {
+                    scope.spawn(move || {
+                        let r = slot
+                            .camera
+                            .grab(timeout)
+                            .and_then(|f| f.verify().map(|_| f))
+                            .and_then(|f| f.image.to_rgb_image());
+                        if let Err(e) = &r {
+                            tracing::warn!(position, camera = slot.number, error = %e, "burst partner lost; motion not measured");
+                        }
+                        (i, r.ok())
+                    })
+                })
+                .collect();
+            handles.into_iter().filter_map(|h| h.join().ok()).filter_map(|(i, r)| r.map(|r| (i, r))).collect()
+        })
+    }
+
+    /// Writes a frame that goes into the dataset and returns its metadata.
+    fn keep(
+        &mut self,
+        i: usize,
+        position: u32,
+        frame: &Frame,
+        grabs: u32,
+        rgb: &image::RgbImage,
+        writer: &DatasetWriter,
+    ) -> Result<FrameMeta, CaptureError> {
+        let number = self.cameras[i].number;
+        let name = view_name(position, number);
+        writer.write_image(&name, rgb)?;
+        let cam_cfg = self.cfg.capture.camera_config();
+        Ok(FrameMeta {
+            camera: number,
+            view: name,
+            sequence: frame.sequence,
+            host_ns: unix_ns(frame.host_timestamp),
+            device_ns: frame.device_timestamp_ns,
+            checksum: frame.checksum,
+            exposure_us: cam_cfg.exposure_us,
+            gain_db: cam_cfg.gain_db,
+            attempts: grabs,
+        })
+    }
+}
+
+/// Writes `rgb` as a PNG at `path` (atomically, its folder created).
+fn write_png(path: &std::path::Path, rgb: &image::RgbImage) -> Result<(), crate::store::error::StoreError> {
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(|e| crate::store::error::StoreError::io(dir, "create", e))?;
+    }
+    let mut bytes = Vec::new();
+    image::ImageEncoder::write_image(
+        image::codecs::png::PngEncoder::new(&mut bytes),
+        rgb.as_raw(),
+        rgb.width(),
+        rgb.height(),
+        image::ExtendedColorType::Rgb8,
+    )
+    .map_err(|err| crate::store::error::StoreError::Image { path: path.to_path_buf(), err })?;
+    crate::store::atomic::write_atomic(path, &bytes)
 }
 
 /// The views (cameras with their world poses) of a captured position: each camera's rig pose
@@ -436,4 +755,91 @@ pub fn views_of(cfg: &Config, record: &PositionRecord) -> Vec<View> {
             })
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn metrics(focus: f64) -> FrameMetrics {
+        FrameMetrics { focus, noise_dn: 1.0, clipped: 0.0, dark: 0.0, motion_px: Some(0.0) }
+    }
+
+    fn decision(camera: u32, passed: bool, focus: &[f64]) -> GateDecision {
+        GateDecision {
+            camera,
+            view: view_name(1, camera),
+            passed,
+            attempts: focus.len() as u32,
+            reference: None,
+            shots: focus
+                .iter()
+                .map(|&f| GateShot {
+                    metrics: metrics(f),
+                    reasons: if passed { vec![] } else { vec!["blur: test".into()] },
+                })
+                .collect(),
+        }
+    }
+
+    fn record(position: u32, decisions: Vec<GateDecision>) -> PositionRecord {
+        let rejected = decisions.iter().filter(|d| !d.passed).map(|d| d.camera).collect();
+        PositionRecord {
+            position,
+            target_m: [0.0; 3],
+            arrival_m: [0.0; 3],
+            arrival_error_m: 0.0,
+            triggered_ns: 0,
+            trigger_spread_ms: 0.0,
+            frames: Vec::new(),
+            cameras_missing: Vec::new(),
+            gate: Some(PositionGate {
+                thresholds: QualityConfig::default(),
+                decisions,
+                rejected,
+                gate_ms: 1.0,
+                metrics_ms: 0.5,
+            }),
+        }
+    }
+
+    #[test]
+    fn own_reference_is_the_median_of_passing_frames_of_the_latest_scans() {
+        let scans = vec![
+            record(1, vec![decision(1, true, &[10.0]), decision(2, false, &[1.0, 1.0, 1.0])]),
+            record(1, vec![decision(1, true, &[3.0, 30.0]), decision(2, true, &[50.0])]),
+            record(1, vec![decision(1, true, &[20.0])]),
+            record(1, vec![decision(1, true, &[1000.0])]),
+        ];
+        let refs = own_focus_references(&scans, 3);
+        // Camera 1: its last passing shots of the 3 newest scans, 10, 30, 20; camera 2 passed once.
+        assert_eq!(refs.get(&1), Some(&20.0));
+        assert_eq!(refs.get(&2), Some(&50.0));
+        assert_eq!(refs.get(&3), None);
+        assert!(own_focus_references(&[], 5).is_empty());
+    }
+
+    #[test]
+    fn rejected_frames_are_listed_by_position_and_camera() {
+        let scans = vec![
+            record(2, vec![decision(7, false, &[1.0, 2.0])]),
+            record(1, vec![decision(3, false, &[1.0])]),
+        ];
+        let r = frames_rejected(&scans);
+        let keys: Vec<(u32, u32, u32)> = r.iter().map(|f| (f.position, f.camera, f.attempts)).collect();
+        assert_eq!(keys, [(1, 3, 1), (2, 7, 2)]);
+        assert_eq!(r[1].view, "p1_c07", "the view the decision named");
+        assert_eq!(r[0].reasons, ["blur: test"]);
+    }
+
+    #[test]
+    fn records_stored_before_the_gate_still_read() {
+        let old = r#"{"position":1,"target_m":[0,0,1],"arrival_m":[0,0,1],"arrival_error_m":0.0,
+            "triggered_ns":5,"trigger_spread_ms":0.1,"frames":[],"cameras_missing":[]}"#;
+        let r: PositionRecord = serde_json::from_str(old).expect("old record");
+        assert_eq!(r.gate, None);
+        let new = record(1, vec![decision(1, true, &[5.0])]);
+        let back: PositionRecord = serde_json::from_str(&serde_json::to_string(&new).unwrap()).unwrap();
+        assert_eq!(back, new);
+    }
 }

@@ -26,6 +26,7 @@
 
 pub mod capture;
 pub mod demo;
+pub mod gate;
 pub mod ops;
 pub mod process;
 pub mod schedule;
@@ -319,12 +320,23 @@ enum Captured {
 }
 
 /// Captures (or resumes capturing) `plot` for `scan_id`.
-async fn scan_plot(ctx: &Arc<Ctx>, scan_id: &str, plot: &PlotConfig) -> Result<Captured, DaemonError> {
+/// `window_end`: the night window's end (no quality-gate re-shoot starts after it).
+async fn scan_plot(
+    ctx: &Arc<Ctx>,
+    scan_id: &str,
+    plot: &PlotConfig,
+    window_end: Option<Timestamp>,
+) -> Result<Captured, DaemonError> {
     let span = tracing::info_span!("plot", scan_id, plot = %plot.id);
-    scan_plot_inner(ctx, scan_id, plot).instrument(span).await
+    scan_plot_inner(ctx, scan_id, plot, window_end).instrument(span).await
 }
 
-async fn scan_plot_inner(ctx: &Arc<Ctx>, scan_id: &str, plot: &PlotConfig) -> Result<Captured, DaemonError> {
+async fn scan_plot_inner(
+    ctx: &Arc<Ctx>,
+    scan_id: &str,
+    plot: &PlotConfig,
+    window_end: Option<Timestamp>,
+) -> Result<Captured, DaemonError> {
     let plot_id = plot.id.as_str();
     let existing = ctx.db(|db| db.plot_scan(scan_id, plot_id))?;
     if let Some(p) = &existing {
@@ -398,6 +410,18 @@ async fn scan_plot_inner(ctx: &Arc<Ctx>, scan_id: &str, plot: &PlotConfig) -> Re
         let limit =
             Duration::try_from_secs_f64(cfg.capture.position_timeout_s + cfg.rig.motion.timeout_s * 2.0)
                 .unwrap_or(Duration::MAX);
+        // The gate's own reference: this camera's passing frames at this plot and position in
+        // the last `reference_scans` scans.
+        let earlier: Vec<PositionRecord> = ctx
+            .db(|db| db.recent_positions(plot_id, position, scan_id, cfg.capture.quality.reference_scans))?
+            .iter()
+            .filter_map(|m| serde_json::from_str(m).ok())
+            .collect();
+        let own_focus = capture::own_focus_references(&earlier, cfg.capture.quality.reference_scans as usize);
+        let window_left = window_end.map(|end| {
+            let ns = end.as_nanosecond() - ctx.clock.now().as_nanosecond();
+            Duration::from_nanos(u64::try_from(ns.max(0)).unwrap_or(u64::MAX))
+        });
         ctx.state(
             Phase::Capturing,
             Some(plot_id),
@@ -415,7 +439,11 @@ async fn scan_plot_inner(ctx: &Arc<Ctx>, scan_id: &str, plot: &PlotConfig) -> Re
                     return (Err(None), events);
                 }
             };
-            let r = hw.capture_position(&plot_c, position, &writer_c, &mut events);
+            let gate_input = capture::GateInput {
+                own_focus,
+                retry_deadline: window_left.map(|left| hw.clock.now().saturating_add(left)),
+            };
+            let r = hw.capture_position(&plot_c, position, &writer_c, &gate_input, &mut events);
             let online = hw.online_count();
             (r.map(|rec| (rec, online)).map_err(Some), events)
         });
@@ -454,6 +482,31 @@ async fn scan_plot_inner(ctx: &Arc<Ctx>, scan_id: &str, plot: &PlotConfig) -> Re
                         format!(
                             "scan {scan_id} plot {plot_id} position {position}: cameras {:?} missing, continuing with {}",
                             record.cameras_missing,
+                            record.frames.len()
+                        ),
+                    );
+                }
+                if let Some(g) = record.gate.as_ref().filter(|g| !g.rejected.is_empty()) {
+                    let why: Vec<String> = g
+                        .decisions
+                        .iter()
+                        .filter(|d| !d.passed)
+                        .map(|d| {
+                            format!(
+                                "camera {} after {} shots: {}",
+                                d.camera,
+                                d.attempts,
+                                d.reasons().join("; ")
+                            )
+                        })
+                        .collect();
+                    ctx.event(
+                        "degraded_scan",
+                        Severity::Warning,
+                        format!(
+                            "scan {scan_id} plot {plot_id} position {position}: quality gate rejected cameras {:?} ({}), continuing with {}",
+                            g.rejected,
+                            why.join("; "),
                             record.frames.len()
                         ),
                     );
@@ -520,8 +573,18 @@ fn finalize_capture(
     let mut missing: Vec<u32> = records.iter().flat_map(|r| r.cameras_missing.iter().copied()).collect();
     missing.sort_unstable();
     missing.dedup();
-    let warnings: Vec<String> =
+    let mut warnings: Vec<String> =
         missing.iter().map(|c| format!("camera {c} did not deliver frames at every position")).collect();
+    let rejected = capture::frames_rejected(&records);
+    for f in &rejected {
+        warnings.push(format!(
+            "camera {} at position {} rejected by the quality gate after {} shots: {}",
+            f.camera,
+            f.position,
+            f.attempts,
+            f.reasons.join("; ")
+        ));
+    }
     let first_ns = records.iter().map(|r| r.triggered_ns).min().unwrap_or(0);
     let captured_at =
         to_offset(Timestamp::from_nanosecond(i128::from(first_ns)).unwrap_or(Timestamp::UNIX_EPOCH))
@@ -535,6 +598,8 @@ fn finalize_capture(
         "exposure_us": ctx.cfg.capture.exposure_us,
         "gain_db": ctx.cfg.capture.gain_db,
         "cameras_missing": missing,
+        "degraded": !missing.is_empty() || !rejected.is_empty(),
+        "frames_rejected": rejected,
         "positions": records,
     });
     writer.write_json("capture.json", &meta).map_err(storage_err)?;
@@ -601,7 +666,7 @@ async fn run_scan_inner(
         if ctx.stop.load(Ordering::SeqCst) {
             return Ok(false);
         }
-        match scan_plot(ctx, scan_id, plot).await? {
+        match scan_plot(ctx, scan_id, plot, window_end).await? {
             Captured::Done(p) => queue_processing(ctx, jobs, *p),
             Captured::Interrupted => return Ok(false),
             Captured::NotDone => {}
@@ -624,7 +689,7 @@ async fn resume(ctx: &Arc<Ctx>, jobs: &mut JoinSet<()>) -> Result<(), DaemonErro
                 continue;
             };
             tracing::info!(scan_id = %p.scan_id, plot = %p.plot_id, "resuming an interrupted capture");
-            match scan_plot(ctx, &p.scan_id, &plot).await? {
+            match scan_plot(ctx, &p.scan_id, &plot, None).await? {
                 Captured::Done(p) => queue_processing(ctx, jobs, *p),
                 Captured::Interrupted => return Ok(()),
                 Captured::NotDone => {}

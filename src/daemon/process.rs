@@ -27,7 +27,26 @@ pub struct ProcessJob {
     pub result: PathBuf,
     pub captured_at: OffsetDateTime,
     pub cameras_missing: Vec<u32>,
+    /// Frames the capture quality gate rejected (from the dataset's `capture.json`).
+    pub frames_rejected: Vec<crate::pipeline::summary::RejectedFrame>,
     pub warnings: Vec<String>,
+}
+
+/// The frames the quality gate rejected, as `finalize_capture` wrote them into
+/// `<dataset>/capture.json` (none for a dataset without one, or from before the gate).
+pub fn rejected_frames_of(dataset: &std::path::Path) -> Vec<crate::pipeline::summary::RejectedFrame> {
+    #[derive(serde::Deserialize)]
+    struct Capture {
+        #[serde(default)]
+        frames_rejected: Vec<crate::pipeline::summary::RejectedFrame>,
+    }
+    match crate::store::atomic::read_json::<Capture>(dataset.join("capture.json")) {
+        Ok(c) => c.frames_rejected,
+        Err(e) => {
+            tracing::warn!(error = %e, "capture.json unreadable; no quality-gate rejections carried into the summary");
+            Vec::new()
+        }
+    }
 }
 
 /// What processing gives back.
@@ -96,6 +115,7 @@ async fn process_inner(
                         result: scan.result.clone(),
                         captured_at: parse_time(scan.captured_at.as_deref()),
                         cameras_missing: scan.cameras_missing.clone(),
+                        frames_rejected: rejected_frames_of(&scan.dataset),
                         warnings: scan.warnings.clone(),
                     };
                     let processor = ctx.processor.clone();
@@ -139,8 +159,8 @@ async fn process_inner(
     ctx.state(Phase::Publishing, Some(&plot_id), None, Some(&scan_id), 1.0);
     // The summary and its `scan_finished` go into the outbox in one transaction, before the
     // status says published: a crash in between publishes both again, never one alone.
-    let outcome =
-        if summary.quality.cameras_missing.is_empty() { ScanOutcome::Ok } else { ScanOutcome::Partial };
+    let degraded = summary.quality.degraded || !summary.quality.cameras_missing.is_empty();
+    let outcome = if degraded { ScanOutcome::Partial } else { ScanOutcome::Ok };
     let finished = ctx
         .logged_event(
             "scan_finished",
@@ -173,6 +193,7 @@ impl Processor for PipelineProcessor {
         opts.scan_id = Some(job.scan_id.clone());
         opts.captured_at = Some(job.captured_at);
         opts.cameras_missing = job.cameras_missing.clone();
+        opts.frames_rejected = job.frames_rejected.clone();
         opts.warnings = job.warnings.clone();
         let out = crate::pipeline::process(&job.dataset, &job.result, &opts).map_err(|e| e.to_string())?;
         Ok(ProcessDone { stages: out.ran(), summary: out.summary })

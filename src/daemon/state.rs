@@ -420,6 +420,30 @@ impl StateDb {
     }
 
     /// The committed positions of a plot scan: (position, metadata JSON), in order.
+    /// The metadata of `position` of `plot_id` in the `limit` latest other scans than
+    /// `scan_id`, newest first (the quality gate's own focus references).
+    pub fn recent_positions(
+        &self,
+        plot_id: &str,
+        position: u32,
+        scan_id: &str,
+        limit: u32,
+    ) -> Result<Vec<String>, DaemonError> {
+        let mut st = self
+            .conn
+            .prepare(
+                "SELECT meta FROM positions WHERE plot_id = ?1 AND position = ?2 AND scan_id != ?3
+                 ORDER BY captured_at DESC LIMIT ?4",
+            )
+            .map_err(|e| self.err("cannot read positions", e))?;
+        let rows = st
+            .query_map(params![plot_id, position, scan_id, limit], |r| r.get(0))
+            .map_err(|e| self.err("cannot read positions", e))?
+            .collect::<rusqlite::Result<Vec<String>>>()
+            .map_err(|e| self.err("cannot read positions", e))?;
+        Ok(rows)
+    }
+
     pub fn positions(&self, scan_id: &str, plot_id: &str) -> Result<Vec<(u32, String)>, DaemonError> {
         let mut st = self
             .conn

@@ -241,7 +241,20 @@ mod tests {
             n_views: 36,
             rows: &rows,
             anova: &anova,
-            quality: Quality { psnr: Some(27.5), ssim: Some(0.81), views_used: 34, cameras_missing: vec![7] },
+            quality: Quality {
+                psnr: Some(27.5),
+                ssim: Some(0.81),
+                views_used: 34,
+                cameras_missing: vec![7],
+                degraded: true,
+                frames_rejected: vec![wheat3dgs_pipeline::summary::RejectedFrame {
+                    view: "p2_c03".into(),
+                    camera: 3,
+                    position: 2,
+                    attempts: 3,
+                    reasons: vec!["blur: focus 10.0 is 0.10 of its own reference (100.0)".into()],
+                }],
+            },
             warnings: vec!["camera 7 did not deliver frames".into()],
         })
         .unwrap()
@@ -290,7 +303,9 @@ mod tests {
         assert_eq!(v["anova"]["volume_cm3"], Value::Null);
         assert_eq!(
             v["quality"],
-            json!({"psnr": 27.5, "ssim": 0.81, "views_used": 34, "cameras_missing": [7]})
+            json!({"psnr": 27.5, "ssim": 0.81, "views_used": 34, "cameras_missing": [7], "degraded": true,
+                "frames_rejected": [{"view": "p2_c03", "camera": 3, "position": 2, "attempts": 3,
+                    "reasons": ["blur: focus 10.0 is 0.10 of its own reference (100.0)"]}]})
         );
         assert_eq!(v["warnings"], json!(["camera 7 did not deliver frames"]));
     }
@@ -350,7 +365,13 @@ mod tests {
             n_views: 36,
             rows: &rows,
             anova: &anova,
-            quality: Quality { psnr: Some(27.5), ssim: Some(0.81), views_used: 36, cameras_missing: vec![] },
+            quality: Quality {
+                psnr: Some(27.5),
+                ssim: Some(0.81),
+                views_used: 36,
+                cameras_missing: vec![],
+                ..Quality::default()
+            },
             warnings: vec![],
         };
         input.warnings = vec!["a warning of about this length, for scale".into(); 3];

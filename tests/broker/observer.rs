@@ -133,7 +133,7 @@ pub fn summary_of(heads: &[HeadRecord], scan_id: &str, plot_id: &str) -> PlotSum
         n_views: 36,
         rows: &rows,
         anova: &anova,
-        quality: Quality { psnr: Some(27.0), ssim: Some(0.8), views_used: 36, cameras_missing: vec![] },
+        quality: Quality { psnr: Some(27.0), ssim: Some(0.8), views_used: 36, ..Quality::default() },
         warnings: vec![],
     })
     .unwrap()

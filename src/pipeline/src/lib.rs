@@ -150,6 +150,9 @@ pub struct ProcessOptions {
     pub captured_at: Option<OffsetDateTime>,
     /// Camera numbers that delivered no frames (goes into `summary.quality`).
     pub cameras_missing: Vec<u32>,
+    /// Frames the capture quality gate rejected (goes into `summary.quality`; with
+    /// `cameras_missing` it makes the summary `degraded`).
+    pub frames_rejected: Vec<crate::summary::RejectedFrame>,
     /// Warnings of capture, carried into `summary.warnings` (the pipeline adds its own).
     pub warnings: Vec<String>,
     pub perceive: PerceiveConfig,
@@ -187,6 +190,7 @@ impl ProcessOptions {
             scan_id: None,
             captured_at: None,
             cameras_missing: Vec::new(),
+            frames_rejected: Vec::new(),
             warnings: Vec::new(),
             perceive: PerceiveConfig::default(),
             reuse_masks: false,
@@ -473,6 +477,7 @@ pub fn process(dataset: &Path, out: &Path, opts: &ProcessOptions) -> Result<Proc
             format!("scan {}", run.scan_id()),
             format!("captured_at {}", run.captured_at()?),
             format!("cameras_missing {:?}", opts.cameras_missing),
+            format!("frames_rejected {:?}", opts.frames_rejected),
             format!("warnings {:?}", opts.warnings),
         ],
     ]
@@ -839,6 +844,8 @@ impl Run<'_> {
                 ssim: tm.ssim.map(f64::from),
                 views_used: u32::try_from(views_used).unwrap_or(u32::MAX),
                 cameras_missing: self.opts.cameras_missing.clone(),
+                degraded: !self.opts.cameras_missing.is_empty() || !self.opts.frames_rejected.is_empty(),
+                frames_rejected: self.opts.frames_rejected.clone(),
             },
             warnings,
         })?;

@@ -145,6 +145,28 @@ pub struct Quality {
     pub views_used: u32,
     /// Camera numbers (1-based) that delivered no frames.
     pub cameras_missing: Vec<u32>,
+    /// The scan lacks views it should have had: a camera missing, or a frame rejected by the
+    /// capture quality gate (`false` in summaries stored before the gate existed).
+    #[serde(default)]
+    pub degraded: bool,
+    /// The frames the capture quality gate left out of the dataset, with its reasons.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub frames_rejected: Vec<RejectedFrame>,
+}
+
+/// A frame the capture quality gate rejected (in `capture.json` and `summary.quality`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RejectedFrame {
+    /// The view it would have been, `p<position>_c<camera:02>`.
+    pub view: String,
+    pub camera: u32,
+    pub position: u32,
+    /// Shots judged at that position (the first and the re-shoots).
+    pub attempts: u32,
+    /// Why its last shot failed, one line each, starting with the kind (`blur`,
+    /// `overexposed`, `underexposed`, `wind`).
+    pub reasons: Vec<String>,
 }
 
 /// The `plot/<plot_id>/summary` payload and `summary.json`, schema `wheat3dgs.plot-summary/1`.
