@@ -123,7 +123,7 @@ fn evaluate(seeds: &[u64], trials: u32) {
             let (mut clean, mut false_alarms) = (0u32, 0u32);
             for &seed in seeds {
                 let all = frames(preset, seed);
-                let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x0047_4154_45);
+                let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x4741_5445);
                 for pos in 1..=3 {
                     let at: Vec<_> = all.iter().filter(|(p, ..)| *p == pos).collect();
                     let focus: Vec<f64> =

@@ -283,10 +283,13 @@ pub struct CaptureConfig {
 /// degraded.
 ///
 /// The defaults pass every clean frame the simulator renders for `tiny` and `small` (seeds 1-4,
-/// all 36 views each, measured by `examples/gate_figures.rs`) with a margin: the lowest focus
-/// ratio against the median of the cameras fired together was 0.53 (default
-/// `min_focus_ratio_cameras` 0.3, x1.8 below); clipped pixels at most 0 % (limit 2 %); dark pixels
-/// at most 0.3 % (limit 20 %, x60); burst motion exactly 0 px (limit 0.5 px).
+/// all 36 views each, each frame's burst partner rendered with independent sensor noise;
+/// `cargo run --example gate_figures -- calibrate`) with a margin: the lowest focus ratio
+/// against the median of the cameras fired together was 0.84 (`min_focus_ratio_cameras` 0.3:
+/// x2.8 below it; `min_focus_ratio` 0.5 applies to a camera's own reference from earlier
+/// scans, which the simulator renders identically — ratio 1 — so that one is a judgement for
+/// the field, not a measurement); clipped pixels 0 % (limit 2 %); dark pixels at most 0.011 % (limit 20 %); burst
+/// motion 0.000 px (limit 0.5 px).
 #[derive(Clone, Debug, PartialEq, serde::Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct QualityConfig {

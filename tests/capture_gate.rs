@@ -32,7 +32,7 @@ fn dataset(root: &Path, plot: &str) -> PathBuf {
     found.remove(0)
 }
 
-fn decision<'a>(capture: &'a Value, position: u64, camera: u64) -> &'a Value {
+fn decision(capture: &Value, position: u64, camera: u64) -> &Value {
     let pos = capture["positions"].as_array().unwrap().iter().find(|p| p["position"] == position).unwrap();
     pos["gate"]["decisions"]
         .as_array()

@@ -259,11 +259,13 @@ mod tests {
     use image::Rgb;
 
     fn checkerboard(w: u32, h: u32, cell: u32) -> RgbImage {
-        RgbImage::from_fn(
-            w,
-            h,
-            |x, y| if (x / cell + y / cell) % 2 == 0 { Rgb([200; 3]) } else { Rgb([50; 3]) },
-        )
+        RgbImage::from_fn(w, h, |x, y| {
+            if (x / cell + y / cell).is_multiple_of(2) {
+                Rgb([200; 3])
+            } else {
+                Rgb([50; 3])
+            }
+        })
     }
 
     /// Separable Gaussian blur with clamped edges.

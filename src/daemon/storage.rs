@@ -2,7 +2,7 @@
 //! policy for raw frames (results are kept forever).
 //!
 //! Retention prunes the `images/` folder of a dataset (the raw frames; cameras, plot and
-//! capture metadata stay) when its plot scan is published (or failed/refused) and either it is
+//! capture metadata stay), and `rejected/` (the frames the quality gate left out) with it, when its plot scan is published (or failed/refused) and either it is
 //! older than `storage.keep_nights` days or the raw frames of all scans take more than
 //! `storage.raw_budget_gb` (oldest first). Scans with work left are never pruned.
 
@@ -81,7 +81,8 @@ pub fn prune_raw(
         .collect();
     // Oldest first, by parsed time (text order is time order only for fixed-width timestamps).
     candidates.sort_by_key(|s| (s.created_at.parse::<jiff::Timestamp>().ok(), s.scan_id.clone()));
-    let mut raw_total: u64 = candidates.iter().map(|s| dir_bytes(&s.dataset.join("images"))).sum();
+    let raw_bytes = |ds: &std::path::Path| dir_bytes(&ds.join("images")) + dir_bytes(&ds.join("rejected"));
+    let mut raw_total: u64 = candidates.iter().map(|s| raw_bytes(&s.dataset)).sum();
     let budget = raw_budget_gb.map(|g| (g * 1e9) as u64);
     let mut pruned = Vec::new();
     for s in candidates {
@@ -91,7 +92,14 @@ pub fn prune_raw(
             continue;
         }
         let images = s.dataset.join("images");
-        let bytes = dir_bytes(&images);
+        let bytes = raw_bytes(&s.dataset);
+        match std::fs::remove_dir_all(s.dataset.join("rejected")) {
+            Ok(()) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => {
+                tracing::warn!(path = %s.dataset.display(), error = %e, "retention: cannot delete rejected frames")
+            }
+        }
         match std::fs::remove_dir_all(&images) {
             Ok(()) => {}
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
@@ -149,6 +157,11 @@ mod tests {
             std::fs::create_dir_all(ds.join("images")).unwrap();
             std::fs::write(ds.join("images/a.png"), vec![0u8; 1000]).unwrap();
             std::fs::write(ds.join("plot.json"), "{}").unwrap();
+            if i == 0 {
+                // The quality gate's rejected frames go with the raw frames.
+                std::fs::create_dir_all(ds.join("rejected")).unwrap();
+                std::fs::write(ds.join("rejected/p1_c01.png"), vec![0u8; 100]).unwrap();
+            }
             db.create_plot_scan(&format!("s{i}"), "p", &ds, &dir.path().join("r")).unwrap();
             db.set_status(&format!("s{i}"), "p", status, None).unwrap();
             datasets.push(ds);
@@ -157,9 +170,10 @@ mod tests {
         let now = jiff::Timestamp::now();
         // Young and within budget: nothing.
         assert!(prune_raw(&db, 7, Some(1.0), now).is_empty());
-        // Over a 1.5 kB budget (2 kB of finished scans): the oldest goes, then it fits.
+        // Over a 1.5 kB budget (2.1 kB of finished scans): the oldest goes, then it fits.
         assert_eq!(prune_raw(&db, 7, Some(1.5e-6), now), [("s0".to_string(), "p".to_string())]);
         assert!(!datasets[0].join("images").exists() && datasets[0].join("plot.json").exists());
+        assert!(!datasets[0].join("rejected").exists());
         assert!(datasets[1].join("images/a.png").exists());
         // Eight days later with keep_nights = 7: the other finished one goes, the one with
         // work left stays until it is finished.
