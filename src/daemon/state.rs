@@ -516,6 +516,25 @@ mod tests {
     }
 
     #[test]
+    fn recent_positions_are_the_latest_other_scans_of_the_plot_and_position() {
+        let dir = tempfile::tempdir().unwrap();
+        let db = StateDb::open(dir.path().join("state/wheatd.sqlite")).unwrap();
+        for (scan, plot, pos, at) in [
+            ("s1", "p1", 1, "2026-06-10T01:00:00.000Z"),
+            ("s2", "p1", 1, "2026-06-11T01:00:00.000Z"),
+            ("s3", "p1", 1, "2026-06-12T01:00:00.000Z"),
+            ("s3", "p1", 2, "2026-06-12T01:01:00.000Z"),
+            ("s3", "p2", 1, "2026-06-12T01:02:00.000Z"),
+            ("now", "p1", 1, "2026-06-13T01:00:00.000Z"),
+        ] {
+            db.commit_position(scan, plot, pos, at, &serde_json::json!({ "scan": scan })).unwrap();
+        }
+        let got = db.recent_positions("p1", 1, "now", 2).unwrap();
+        assert_eq!(got, [r#"{"scan":"s3"}"#, r#"{"scan":"s2"}"#], "newest first, the current scan left out");
+        assert_eq!(db.recent_positions("p1", 3, "now", 5).unwrap().len(), 0);
+    }
+
+    #[test]
     fn plot_scan_life_cycle_survives_reopening() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("state/wheatd.sqlite");
