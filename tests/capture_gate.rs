@@ -188,3 +188,67 @@ fn quality_config_is_validated_with_key_paths() {
     let all = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     assert!(all.contains("faults.blur_rate") && all.contains("faults.wind_shift_px"), "{all}");
 }
+
+/// The gate through `Hardware::capture_position` itself (no broker, no processing): a camera's
+/// own reference from an earlier scan takes over from the cameras' median, and
+/// `capture.quality.enabled = false` keeps every frame as before.
+#[test]
+fn own_reference_takes_over_and_the_gate_can_be_turned_off() {
+    use std::sync::Arc;
+    use wheat3dgs::config::Config;
+    use wheat3dgs::daemon::capture::{own_focus_references, GateInput, Hardware};
+    use wheat3dgs::daemon::gate::ReferenceKind;
+    use wheat3dgs::store::dataset::DatasetWriter;
+
+    let dir = tempfile::tempdir().unwrap();
+    let text = wheat3dgs::daemon::demo::simulated_config_toml(
+        wheat3dgs::sim::Preset::Tiny,
+        5,
+        &dir.path().join("store"),
+        "mqtt://127.0.0.1:1",
+    );
+    let mut cfg = Config::parse(&text).unwrap();
+    cfg.capture.quality.max_retries = 0;
+    cfg.rig.cameras[1].faults =
+        Some(wheat3dgs_hal::MockCameraFaults { blur_rate: 1.0, ..Default::default() });
+    let cfg = Arc::new(cfg);
+    let plot = cfg.plots[0].clone();
+    let mut hw = Hardware::open(cfg.clone()).unwrap();
+    let writer = DatasetWriter::create(dir.path().join("a")).unwrap();
+    let mut events = Vec::new();
+
+    // First scan: no own reference; camera 2 is blurred against the cameras' median.
+    let first = hw.capture_position(&plot, 1, &writer, &GateInput::default(), &mut events).unwrap();
+    let gate = first.gate.as_ref().unwrap();
+    assert_eq!(gate.rejected, [2]);
+    assert!(gate.decisions.iter().all(|d| d.reference.unwrap().kind == ReferenceKind::Cameras));
+    assert_eq!(first.frames.len(), 11);
+    assert!(!writer.root().join("images/p1_c02.png").exists());
+    assert!(writer.root().join("rejected/p1_c02.png").is_file());
+
+    // A later scan: each camera against its own passing frames; camera 3's reference made 10x
+    // sharper than it is, so it reads as blurred against its own reference only.
+    let mut own = own_focus_references(std::slice::from_ref(&first), 5);
+    assert!(!own.contains_key(&2), "a rejected frame makes no reference");
+    *own.get_mut(&3).unwrap() *= 10.0;
+    let input = GateInput { own_focus: own, retry_deadline: None };
+    let writer = DatasetWriter::create(dir.path().join("b")).unwrap();
+    let second = hw.capture_position(&plot, 1, &writer, &input, &mut events).unwrap();
+    let gate = second.gate.as_ref().unwrap();
+    assert_eq!(gate.rejected, [2, 3]);
+    for d in &gate.decisions {
+        let kind = d.reference.unwrap().kind;
+        assert_eq!(kind, if d.camera == 2 { ReferenceKind::Cameras } else { ReferenceKind::Own }, "{d:?}");
+    }
+    let c3 = gate.decisions.iter().find(|d| d.camera == 3).unwrap();
+    assert!(c3.reasons()[0].starts_with("blur: ") && c3.reasons()[0].contains("its own reference"), "{c3:?}");
+
+    // Gate off: one frame per camera, the blurred one included, no decisions.
+    let mut off = (*cfg).clone();
+    off.capture.quality.enabled = false;
+    let mut hw = Hardware::open(Arc::new(off)).unwrap();
+    let writer = DatasetWriter::create(dir.path().join("c")).unwrap();
+    let r = hw.capture_position(&plot, 1, &writer, &GateInput::default(), &mut events).unwrap();
+    assert_eq!((r.frames.len(), r.gate.is_none()), (12, true));
+    assert!(writer.root().join("images/p1_c02.png").is_file());
+}
