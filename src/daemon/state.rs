@@ -521,6 +521,30 @@ impl StateDb {
     }
 
     /// The committed positions of a plot scan: (position, metadata JSON), in order.
+    /// The metadata of `position` of `plot_id` in the `limit` latest other scans than
+    /// `scan_id`, newest first (the quality gate's own focus references).
+    pub fn recent_positions(
+        &self,
+        plot_id: &str,
+        position: u32,
+        scan_id: &str,
+        limit: u32,
+    ) -> Result<Vec<String>, DaemonError> {
+        let mut st = self
+            .conn
+            .prepare(
+                "SELECT meta FROM positions WHERE plot_id = ?1 AND position = ?2 AND scan_id != ?3
+                 ORDER BY captured_at DESC LIMIT ?4",
+            )
+            .map_err(|e| self.err("cannot read positions", e))?;
+        let rows = st
+            .query_map(params![plot_id, position, scan_id, limit], |r| r.get(0))
+            .map_err(|e| self.err("cannot read positions", e))?
+            .collect::<rusqlite::Result<Vec<String>>>()
+            .map_err(|e| self.err("cannot read positions", e))?;
+        Ok(rows)
+    }
+
     pub fn positions(&self, scan_id: &str, plot_id: &str) -> Result<Vec<(u32, String)>, DaemonError> {
         let mut st = self
             .conn
@@ -590,6 +614,25 @@ mod tests {
         );
         db.finish_run("m").unwrap();
         assert_eq!(db.unfinished_runs().unwrap().len(), 1);
+    }
+
+    #[test]
+    fn recent_positions_are_the_latest_other_scans_of_the_plot_and_position() {
+        let dir = tempfile::tempdir().unwrap();
+        let db = StateDb::open(dir.path().join("state/wheatd.sqlite")).unwrap();
+        for (scan, plot, pos, at) in [
+            ("s1", "p1", 1, "2026-06-10T01:00:00.000Z"),
+            ("s2", "p1", 1, "2026-06-11T01:00:00.000Z"),
+            ("s3", "p1", 1, "2026-06-12T01:00:00.000Z"),
+            ("s3", "p1", 2, "2026-06-12T01:01:00.000Z"),
+            ("s3", "p2", 1, "2026-06-12T01:02:00.000Z"),
+            ("now", "p1", 1, "2026-06-13T01:00:00.000Z"),
+        ] {
+            db.commit_position(scan, plot, pos, at, &serde_json::json!({ "scan": scan })).unwrap();
+        }
+        let got = db.recent_positions("p1", 1, "now", 2).unwrap();
+        assert_eq!(got, [r#"{"scan":"s3"}"#, r#"{"scan":"s2"}"#], "newest first, the current scan left out");
+        assert_eq!(db.recent_positions("p1", 3, "now", 5).unwrap().len(), 0);
     }
 
     #[test]

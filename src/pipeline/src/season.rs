@@ -22,7 +22,7 @@
 //! - `skipped` — the run has no result for the plot (not scanned, capture or processing
 //!   failed); its points have no mean;
 //! - `degraded` — the night was measured with cameras missing or frames the capture quality
-//!   gate rejected (`quality.cameras_missing`, `quality.degraded`);
+//!   gate rejected (`quality.cameras_missing`, `quality.frames_rejected`, `quality.degraded`);
 //! - `jump` — heads only grow, so a night's mean lies between those of the nearest earlier
 //!   and later nights (the latest night: at or above the earlier one and below it plus twice
 //!   the last night-to-night growth, as growth slows after emergence). A night outside that
@@ -233,9 +233,16 @@ fn t975(df: usize) -> Option<f64> {
 
 /// Why a measured night counts as degraded (empty: it does not).
 fn degraded_reasons(s: &PlotSummary) -> Vec<String> {
+    let q = &s.quality;
     let mut out = Vec::new();
-    if !s.quality.cameras_missing.is_empty() {
-        out.push(format!("cameras {:?} delivered no frames", s.quality.cameras_missing));
+    if !q.cameras_missing.is_empty() {
+        out.push(format!("cameras {:?} delivered no frames", q.cameras_missing));
+    }
+    for f in &q.frames_rejected {
+        out.push(format!("{} left out by the quality gate: {}", f.view, f.reasons.join("; ")));
+    }
+    if q.degraded && out.is_empty() {
+        out.push("the capture was degraded".into());
     }
     out
 }
@@ -789,6 +796,28 @@ mod tests {
         // Six digits: 1/3 is written 0.333333.
         assert_eq!(round6(1.0 / 3.0), 0.333333);
         assert_eq!(round6(123456.7), 123457.0);
+    }
+
+    #[test]
+    fn a_frame_the_quality_gate_rejected_makes_the_night_degraded() {
+        let mut nights = vec![measured(1, &[5.0], 20), measured(2, &[5.5], 20)];
+        if let NightResult::Measured(s) = &mut nights[1].result {
+            s.quality.degraded = true;
+            s.quality.frames_rejected = vec![crate::summary::RejectedFrame {
+                view: "p2_c04".into(),
+                camera: 4,
+                position: 2,
+                attempts: 3,
+                reasons: vec!["blur: focus 0.2 of its reference".into()],
+            }];
+        }
+        let season = PlotSeason::build("rig", "p1", &nights).unwrap();
+        assert_eq!(season.nights[1].status, NightStatus::Degraded);
+        assert_eq!(
+            season.nights[1].reasons,
+            vec!["p2_c04 left out by the quality gate: blur: focus 0.2 of its reference"]
+        );
+        assert_eq!(season.rows[0].length_cm[1].flags, vec![Flag::Degraded]);
     }
 
     #[test]
