@@ -224,6 +224,15 @@ fn a_simulated_season_through_the_daemon() {
         }
         scans.push(request_scan(port, &db));
         wait_for("the night done", WAIT, || all_done(&db));
+        if night == 1 {
+            // A night without a summary updates the retained season too.
+            let topic = format!("{PREFIX}/plot/{PLOT}/season");
+            wait_for("the skipped night published", WAIT, || {
+                retained(port, &topic)["nights"].as_array().is_some_and(|n| n.len() == 2)
+            });
+            let doc = retained(port, &topic);
+            assert_eq!(doc["nights"][1]["status"], "skipped", "{doc}");
+        }
     }
 
     // Each captured night's dataset holds that night's true heads: the plot grew.

@@ -200,6 +200,13 @@ impl Ctx {
     }
 
     fn finish_scan(&self, scan_id: &str, plot_id: &str, outcome: ScanOutcome) {
+        // A night without a summary still changes the season (a skipped night); a measured one
+        // is published with its summary (`process`).
+        if outcome == ScanOutcome::Failed {
+            if let Some(season) = process::season_of(self, plot_id) {
+                let _ = self.publisher.publish_season(&season);
+            }
+        }
         *lock(&self.last_scan) = Some(LastScan {
             scan_id: scan_id.to_string(),
             plot_id: Some(plot_id.to_string()),

@@ -184,7 +184,7 @@ async fn process_inner(
 /// The plot's season from the state database, this night included (its summary is stored
 /// before it is published), cut to its latest nights if the whole does not fit one message.
 /// `None` (logged) if it cannot be read: the night's summary is published without it.
-fn season_of(ctx: &Ctx, plot_id: &str) -> Option<crate::pipeline::season::PlotSeason> {
+pub(super) fn season_of(ctx: &Ctx, plot_id: &str) -> Option<crate::pipeline::season::PlotSeason> {
     let nights = match ctx.db(|db| db.season_nights(plot_id)) {
         Ok(n) => n,
         Err(e) => {

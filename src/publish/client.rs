@@ -222,6 +222,8 @@ enum Request {
     Event(EventPayload),
     /// A recorded event whose sender waits until it is on disk.
     Record(Box<EventPayload>, oneshot::Sender<Result<()>>),
+    /// A plot's season alone (a night without a summary: failed or refused).
+    Season(Box<PlotSeason>),
     Shutdown(oneshot::Sender<Result<()>>),
 }
 
@@ -324,6 +326,20 @@ impl Publisher {
             )
         })
         .await
+    }
+
+    /// Stores a plot's season (retained on `plot/<plot_id>/season`) in the outbox, for a night
+    /// that has no summary to go with it (failed, refused). Not waited for; when 256 requests
+    /// are queued it is dropped with a warning (the next night's update carries it).
+    pub fn publish_season(&self, season: &PlotSeason) -> Result<()> {
+        match self.requests.try_send(Request::Season(Box::new(season.clone()))) {
+            Ok(()) => Ok(()),
+            Err(mpsc::error::TrySendError::Full(_)) => {
+                tracing::warn!("MQTT request queue full: season of {} not updated", season.plot_id);
+                Ok(())
+            }
+            Err(mpsc::error::TrySendError::Closed(_)) => Err(PublishError::Stopped),
+        }
     }
 
     /// Stores a recorded event ([`kinds::RECORDED`]) in the outbox and returns once it is on
@@ -606,6 +622,19 @@ impl Worker {
             }
             Request::Record(event, reply) => {
                 let _ = reply.send(self.record_event(*event));
+            }
+            Request::Season(season) => {
+                let stored = self
+                    .topics
+                    .season(&season.plot_id)
+                    .and_then(|topic| self.outbox.enqueue(&season.msg_id, &topic, &season.to_json(), true));
+                match stored {
+                    Ok(_) => {
+                        self.refresh_outbox_len();
+                        self.send_rows();
+                    }
+                    Err(e) => tracing::warn!("season of {} not stored: {e}", season.plot_id),
+                }
             }
             Request::Event(event) if kinds::is_recorded(&event.kind) => {
                 let _ = self.record_event(event);
