@@ -291,6 +291,39 @@ fn a_closed_stdout_ends_a_command_quietly_not_with_a_panic() {
     assert_eq!(o.status.signal(), Some(libc::SIGPIPE), "{:?}: {err}", o.status);
 }
 
+/// `bench-splat --scene` (issue 19): the real training loop of a dataset folder on both
+/// backends (lavapipe here), one row each with its held-out PSNR; a folder that is not a
+/// dataset is a one-line error.
+#[test]
+fn bench_splat_benchmarks_a_dataset_folder() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("tiny");
+    let ds_s = ds.to_str().unwrap();
+    let o = wheatd(&["simulate", "--preset", "tiny", "--seed", "2", "--out", ds_s]);
+    assert!(o.status.success());
+    let o = wheatd(&["bench-splat", "--steps", "3", "--gaussians", "3000", "--json", "--scene", ds_s]);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let v = one_json(&o);
+    let rows = v["rows"].as_array().unwrap();
+    let backends: Vec<&str> = rows.iter().map(|r| r["backend"].as_str().unwrap()).collect();
+    // With a Vulkan device (lavapipe in CI) a Vulkan row, then the CPU's.
+    assert_eq!(backends.last(), Some(&"cpu"), "{v}");
+    assert_eq!(rows.len(), if v["device"].is_string() { 2 } else { 1 }, "{v}");
+    for r in rows {
+        assert_eq!(
+            (r["steps"].as_u64(), r["width"].as_u64(), r["height"].as_u64()),
+            (Some(3), Some(160), Some(121))
+        );
+        assert!(r["steps_per_s"].as_f64().unwrap() > 0.0 && r["psnr"].as_f64().unwrap() > 5.0, "{r}");
+        assert!(r["gaussians"].as_u64().unwrap() <= 3000);
+    }
+    let o = wheatd(&["bench-splat", "--steps", "3", "--scene", dir.path().to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1));
+    let err = text(&o.stderr);
+    let errors: Vec<&str> = err.lines().filter(|l| l.starts_with("error")).collect();
+    assert!(errors.len() == 1 && errors[0].contains("sparse/0"), "{err}");
+}
+
 /// `scripts/gpu-bench.sh` (issue 19) end to end with this build's binary, on a small scene and
 /// a short training: one JSON file with the bench rows, the training's figures and the device
 /// (lavapipe here, or none: then its error and the CPU's rows).

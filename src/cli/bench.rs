@@ -22,6 +22,12 @@ pub struct Args {
     /// Skip the CPU backend.
     #[arg(long)]
     pub no_cpu: bool,
+    /// Benchmark the training of this dataset folder (COLMAP or nerfstudio) instead of a
+    /// synthetic scene: `--steps` steps of the real training loop on each backend (default
+    /// 10 steps; try 500), with the held-out PSNR reached. `--gaussians` then caps the model
+    /// (`--max-gaussians` of `train`) when one count is given.
+    #[arg(long, value_name = "DIR")]
+    pub scene: Option<std::path::PathBuf>,
     /// Print the figures as one JSON document (`device`, `device_error`, `rows`, `peak_rss_bytes`).
     #[arg(long)]
     pub json: bool,
@@ -30,7 +36,16 @@ pub struct Args {
 pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     // The Vulkan backend always runs (the CPU one too unless --no-cpu): --device always applies.
     let device = a.device.as_deref().unwrap_or("auto");
-    let report = wheat3dgs::splat::bench::run(&a.gaussians, a.width, a.height, a.steps, device, !a.no_cpu)?;
+    let report = match &a.scene {
+        Some(dir) => {
+            let cap = match a.gaussians.as_slice() {
+                [n] => Some(*n),
+                _ => None,
+            };
+            wheat3dgs::splat::bench::run_scene(dir, a.steps, cap, device, !a.no_cpu)?
+        }
+        None => wheat3dgs::splat::bench::run(&a.gaussians, a.width, a.height, a.steps, device, !a.no_cpu)?,
+    };
     if a.json {
         super::print_json(&report)?;
         return Ok(ExitCode::SUCCESS);

@@ -5,6 +5,11 @@
 //! towards the image of another random scene of the same size, one fixed camera. Both
 //! backends run [`Backend::train_step`] with Adam; the first step of each is a warm-up and is
 //! not timed. Wall-clock figures are for reports only, never asserted.
+//!
+//! [`run_scene`] benchmarks a dataset folder instead (`bench-splat --scene DIR`): the real
+//! training loop (initial points, every training view in turn, densification, held-out
+//! evaluation) for a given number of steps on each backend, with its steps/s, held-out PSNR and
+//! peak memory.
 
 use std::time::Instant;
 
@@ -51,6 +56,9 @@ pub struct BenchRow {
     /// Mean GPU milliseconds per stage and step (Vulkan; empty for the CPU).
     pub stages_ms: Vec<(String, f64)>,
     pub final_loss: f32,
+    /// Held-out PSNR after the run, dB (`--scene` only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub psnr: Option<f32>,
 }
 
 /// `n` random Gaussians (seeded), sizes and colours in the range of a plot scene.
@@ -155,6 +163,7 @@ pub fn bench_scene(
             peak_backend_bytes: vk.peak_device_bytes(),
             stages_ms: stages,
             final_loss: loss,
+            psnr: None,
         });
     }
     if cpu {
@@ -171,6 +180,7 @@ pub fn bench_scene(
             peak_backend_bytes: b.memory_bytes(),
             stages_ms: Vec::new(),
             final_loss: loss,
+            psnr: None,
         });
     }
     Ok(rows)
@@ -231,6 +241,72 @@ pub fn run(
     Ok(BenchReport { device, rows, peak_rss_bytes: crate::train::memory::peak_rss_bytes() })
 }
 
+/// `wheatd bench-splat --scene DIR`: `steps` steps of the training of the dataset at `dir`
+/// (COLMAP or nerfstudio) on the Vulkan device `device` picks and (when `cpu`) on the CPU, each
+/// into a scratch folder that is removed afterwards. Without a Vulkan device the CPU runs alone
+/// (the report says why).
+pub fn run_scene(
+    dir: &std::path::Path,
+    steps: u32,
+    max_gaussians: Option<usize>,
+    device: &str,
+    cpu: bool,
+) -> Result<BenchReport, BenchSceneError> {
+    use crate::train::{train_on, BackendKind, TrainConfig};
+    if steps == 0 {
+        return Err(BenchSceneError::Config("steps must be at least 1"));
+    }
+    let sel: crate::vulkan::DeviceSelector = device.parse().unwrap_or_default();
+    let device = match VulkanContext::new(&sel) {
+        Ok(c) => Ok(c.info().to_string()),
+        Err(e) => Err(e.to_string()),
+    };
+    let mut config = TrainConfig::default().with_steps(u64::from(steps));
+    config.max_gaussians = max_gaussians;
+    let mut kinds = Vec::new();
+    if device.is_ok() {
+        kinds.push(BackendKind::Vulkan);
+    }
+    if cpu {
+        kinds.push(BackendKind::Cpu);
+    }
+    let mut rows = Vec::new();
+    for kind in kinds {
+        let scratch = std::env::temp_dir().join(format!("wheatd-bench-{}-{kind:?}", std::process::id()));
+        tracing::info!("benchmarking {} steps of {} with {kind:?}", steps, dir.display());
+        let m = train_on(dir, &scratch, &config, kind, &sel, |_| {});
+        let _ = std::fs::remove_dir_all(&scratch);
+        let m = m?;
+        let (w, h) = (m.resolution.working[0], m.resolution.working[1]);
+        rows.push(BenchRow {
+            backend: match &m.device {
+                Some(d) => format!("vulkan ({d})"),
+                None => m.backend.clone(),
+            },
+            gaussians: m.gaussians,
+            width: w,
+            height: h,
+            steps,
+            ms_per_step: 1e3 / m.steps_per_s,
+            steps_per_s: m.steps_per_s,
+            peak_backend_bytes: m.peak_backend_bytes,
+            stages_ms: Vec::new(),
+            final_loss: m.final_loss,
+            psnr: m.psnr,
+        });
+    }
+    Ok(BenchReport { device, rows, peak_rss_bytes: crate::train::memory::peak_rss_bytes() })
+}
+
+/// Error of [`run_scene`].
+#[derive(Debug, thiserror::Error)]
+pub enum BenchSceneError {
+    #[error(transparent)]
+    Train(#[from] crate::train::TrainError),
+    #[error("bench: {0}")]
+    Config(&'static str),
+}
+
 impl std::fmt::Display for BenchReport {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match &self.device {
@@ -245,12 +321,13 @@ impl std::fmt::Display for BenchReport {
             for r in &scene {
                 writeln!(
                     f,
-                    "{w}x{h} {n} Gaussians, {}: {:.1} ms/step = {:.2} steps/s, peak backend memory {}, loss {}",
+                    "{w}x{h} {n} Gaussians, {}: {:.1} ms/step = {:.2} steps/s, peak backend memory {}, loss {}{}",
                     r.backend,
                     r.ms_per_step,
                     r.steps_per_s,
                     crate::train::memory::human_bytes(r.peak_backend_bytes),
-                    wheat3dgs_core::text::significant(f64::from(r.final_loss), 4)
+                    wheat3dgs_core::text::significant(f64::from(r.final_loss), 4),
+                    r.psnr.map_or(String::new(), |p| format!(", held-out PSNR {p:.2} dB"))
                 )?;
                 if !r.stages_ms.is_empty() {
                     let st: Vec<String> = r.stages_ms.iter().map(|(l, t)| format!("{l} {t:.1}")).collect();
