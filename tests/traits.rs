@@ -30,6 +30,24 @@ fn traits_of_ground_truth_samples_match_the_ground_truth() {
 
     let est = read_heads_csv(&out).unwrap();
     let gt = read_heads_csv(ds.join("gt/heads.csv")).unwrap();
+
+    // --json: the same heads and rows as the files, one document on stdout.
+    let o = wheatd(&[
+        "traits",
+        s(&ds.join("gt/heads")),
+        "--out",
+        s(&out),
+        "--plot",
+        s(&ds.join("plot.json")),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["heads"].as_array().unwrap().len(), est.len());
+    assert_eq!(v["heads"][0]["id"], est[0].id);
+    assert_eq!(v["rows"].as_array().unwrap().len(), 6);
+    assert!(v["anova"]["length_cm"]["F"].as_f64().unwrap() > 0.0, "{v}");
+    assert!(v["unmeasured"].as_array().unwrap().is_empty());
     assert_eq!(est.len(), gt.len());
     for (e, g) in est.iter().zip(&gt) {
         assert_eq!((e.id, e.row, &e.genotype), (g.id, g.row, &g.genotype), "row assignment");

@@ -35,16 +35,38 @@ pub struct Args {
     /// sum of slice ellipses; the default).
     #[arg(long, value_enum, default_value_t = wheat3dgs::phenotype::TraitMethod::Extent)]
     pub method: wheat3dgs::phenotype::TraitMethod,
+    /// Print `{heads_csv, heads, unmeasured, rows_csv, rows, anova}` as JSON instead of the
+    /// text lines (the files are written all the same).
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// What `wheatd traits --json` prints.
+#[derive(serde::Serialize)]
+struct TraitsJson<'a> {
+    heads_csv: &'a Path,
+    heads: &'a [wheat3dgs::store::heads::HeadRecord],
+    /// Heads without traits, and why.
+    unmeasured: Vec<Unmeasured>,
+    rows_csv: Option<PathBuf>,
+    rows: Vec<wheat3dgs::phenotype::rows::RowSummary>,
+    anova: Option<wheat3dgs::phenotype::rows::AnovaByTrait>,
+}
+
+#[derive(serde::Serialize)]
+struct Unmeasured {
+    id: u32,
+    reason: String,
 }
 
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
-    let Args { heads_dir, head_cloud, dataset, out, plot, rows, seed, method } = args;
+    let Args { heads_dir, head_cloud, dataset, out, plot, rows, seed, method, json } = args;
     let head_cloud = head_cloud.unwrap_or(if dataset.is_some() {
         wheat3dgs::phenotype::HeadCloud::Hull
     } else {
         wheat3dgs::phenotype::HeadCloud::Auto
     });
-    traits(&heads_dir, head_cloud, dataset, &out, plot, rows, seed, method)
+    traits(&heads_dir, head_cloud, dataset, &out, plot, rows, seed, method, json)
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -57,6 +79,7 @@ fn traits(
     rows: Option<PathBuf>,
     seed: u64,
     method: wheat3dgs::phenotype::TraitMethod,
+    json: bool,
 ) -> anyhow::Result<ExitCode> {
     use wheat3dgs::phenotype::{batch, rows as prow, TraitParams};
     if rows.is_some() && plot.is_none() {
@@ -96,22 +119,45 @@ fn traits(
     };
     let records: Vec<_> = measured.iter().map(|m| m.record.clone()).collect();
     wheat3dgs::store::heads::write_heads_csv(out, &records)?;
-    let ok = measured.iter().filter(|m| m.reason().is_none()).count();
+    let unmeasured: Vec<Unmeasured> = measured
+        .iter()
+        .filter_map(|m| m.reason().map(|r| Unmeasured { id: m.record.id, reason: r.to_string() }))
+        .collect();
+    let table = match &plot {
+        Some(plot) => {
+            let rows_path = rows.unwrap_or_else(|| out.with_file_name("rows.csv"));
+            let summaries = prow::row_summaries(&records, Some(plot));
+            prow::write_rows_csv(&rows_path, &summaries)?;
+            Some((rows_path, summaries, prow::anova_by_trait(&records)))
+        }
+        None => None,
+    };
+    if json {
+        let (rows_csv, rows, anova) = match table {
+            Some((p, r, a)) => (Some(p), r, Some(a)),
+            None => (None, Vec::new(), None),
+        };
+        super::print_json(&TraitsJson {
+            heads_csv: out,
+            heads: &records,
+            unmeasured,
+            rows_csv,
+            rows,
+            anova,
+        })?;
+        return Ok(ExitCode::SUCCESS);
+    }
     println!(
         "{}: {} heads, {} measured, in {:.2} s",
         out.display(),
         measured.len(),
-        ok,
+        measured.len() - unmeasured.len(),
         t.elapsed().as_secs_f64()
     );
-    for m in measured.iter().filter(|m| m.reason().is_some()) {
-        println!("  head {}: no traits: {}", m.record.id, m.reason().unwrap_or_default());
+    for u in &unmeasured {
+        println!("  head {}: no traits: {}", u.id, u.reason);
     }
-    if let Some(plot) = &plot {
-        let rows_path = rows.unwrap_or_else(|| out.with_file_name("rows.csv"));
-        let summaries = prow::row_summaries(&records, Some(plot));
-        prow::write_rows_csv(&rows_path, &summaries)?;
-        let anova = prow::anova_by_trait(&records);
+    if let Some((rows_path, summaries, anova)) = &table {
         println!("{}: {} rows", rows_path.display(), summaries.len());
         for tr in [prow::Trait::Length, prow::Trait::Width, prow::Trait::Volume] {
             match anova.get(tr) {
