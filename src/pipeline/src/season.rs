@@ -34,7 +34,8 @@
 //!   Found worst first, one at a time, each jump left out of the judging of the others; a
 //!   series needs [`JUMP_MIN_NIGHTS`] measured nights. A night whose head count jumps so (count
 //!   se: its square root), or on which at least half the rows measured (two or more) jump, is
-//!   flagged in [`SeasonNight::flags`]: one fault moves every row.
+//!   flagged in [`SeasonNight::flags`]: one fault moves every row. Only means of at least
+//!   [`JUMP_MIN_HEADS`] heads are judged or judge others.
 
 use serde::{Deserialize, Serialize};
 use statrs::distribution::{ContinuousCDF, StudentsT};
@@ -55,6 +56,9 @@ pub const JUMP_Z: f64 = 4.0;
 pub const JUMP_REL: f64 = 0.15;
 /// Measured nights a curve needs before any of them can be a jump.
 pub const JUMP_MIN_NIGHTS: usize = 3;
+/// Heads a row's night needs to be judged or to judge others: the mean of one or two heads
+/// has no usable standard error.
+pub const JUMP_MIN_HEADS: usize = 3;
 
 /// What one run gave for the plot.
 #[derive(Clone, Debug, PartialEq)]
@@ -480,8 +484,14 @@ impl PlotSeason {
                         prev = Some((m, p.se));
                     }
                 }
-                // Jumps against the row's curve (a mean without an se counts as exact).
-                let idx: Vec<usize> = (0..points.len()).filter(|&i| points[i].mean.is_some()).collect();
+                // Jumps against the row's curve, among the means of enough heads.
+                let idx: Vec<usize> = (0..points.len())
+                    .filter(|&i| {
+                        points[i].mean.is_some()
+                            && points[i].se.is_some()
+                            && points[i].n_heads >= JUMP_MIN_HEADS
+                    })
+                    .collect();
                 let values: Vec<Obs> = idx
                     .iter()
                     .map(|&i| Obs {
