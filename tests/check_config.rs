@@ -42,7 +42,7 @@ fn each_bad_value_is_named_by_its_key_path() {
         ("url = \"mqtt://127.0.0.1:1883\"", "url = \"http://x\"", "mqtt.url", "mqtt://"),
         ("number = 2\n", "number = 1\n", "rig.cameras[1].number", "already used"),
         ("steps = 2000", "steps = 0", "pipeline.steps", "must be > 0"),
-        ("steps = 2000", "steps = 2000\ndownscale = 0.5", "pipeline.downscale", "factor >= 1"),
+        ("steps = 2000", "steps = 2000\ndownscale = 0.5", "pipeline.downscale", "must be a number >= 1"),
         ("steps = 2000", "steps = 2000\nmax_resolution = 8", "pipeline.max_resolution", "at least 16"),
         ("level = \"info\"", "level = \"wheat3dgs=loud\"", "logging.level", "expected a tracing filter"),
         ("exposure_us = 2000.0", "exposure_us = -5.0", "capture.exposure_us", "positive"),
