@@ -55,6 +55,37 @@ pub struct Config {
     pub simulation: Option<SimulationConfig>,
     #[serde(default)]
     pub logging: LoggingConfig,
+    /// Where captured plots are processed: here, or on a Slurm cluster.
+    #[serde(default)]
+    pub processing: ProcessingConfig,
+    /// The `[pipeline]` table as it was written (TOML), for the `pipeline.toml` of a cluster
+    /// job; empty for a config built in code (the cluster job then gets the defaults).
+    #[serde(skip)]
+    pub pipeline_toml: String,
+}
+
+/// `processing.backend`: where `wheatd process` runs for the daemon.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ProcessingBackend {
+    /// On this computer (the default).
+    #[default]
+    Local,
+    /// Submitted to a Slurm cluster (`[processing.slurm]`), the local backend taking over
+    /// when the cluster is unreachable for `fallback_after_s`.
+    Slurm,
+}
+
+/// `[processing]`.
+#[derive(Clone, Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProcessingConfig {
+    #[serde(default)]
+    pub backend: ProcessingBackend,
+    /// Required with `backend = "slurm"`; also what `wheatd cluster check` and `wheatd
+    /// reprocess --backend slurm` use.
+    #[serde(default)]
+    pub slurm: Option<wheat3dgs_cluster::SlurmConfig>,
 }
 
 /// `[logging]`: what `wheatd run` / `scan` log. `RUST_LOG`, when set, overrides it.
@@ -523,6 +554,19 @@ impl Config {
 
     /// Parses TOML text; the error names the key path and the line.
     pub fn parse(text: &str) -> Result<Config, ConfigIssue> {
+        let mut cfg = Self::parse_only(text)?;
+        // Parsed above, so the text is valid TOML; the table is re-serialized on its own.
+        if let Ok(table) = text.parse::<toml::Table>() {
+            if let Some(p) = table.get("pipeline").and_then(|p| p.as_table()) {
+                let mut t = toml::Table::new();
+                t.insert("pipeline".into(), toml::Value::Table(p.clone()));
+                cfg.pipeline_toml = toml::to_string(&t).unwrap_or_default();
+            }
+        }
+        Ok(cfg)
+    }
+
+    fn parse_only(text: &str) -> Result<Config, ConfigIssue> {
         let de = toml::Deserializer::new(text);
         serde_path_to_error::deserialize(de).map_err(|e| {
             let path = e.path().to_string();
@@ -743,6 +787,19 @@ impl Config {
         for i in self.pipeline.validate() {
             let i = i.under("pipeline");
             push(i.path, i.message);
+        }
+        match (&self.processing.backend, &self.processing.slurm) {
+            (ProcessingBackend::Slurm, None) => push(
+                "processing.slurm".into(),
+                "required with processing.backend = \"slurm\" (at least shared_dir)".into(),
+            ),
+            (_, Some(s)) => {
+                for i in s.validate() {
+                    let i = i.under("processing.slurm");
+                    push(i.path, i.message);
+                }
+            }
+            _ => {}
         }
 
         let mq = &self.mqtt;

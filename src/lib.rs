@@ -13,6 +13,7 @@ pub mod publish;
 pub mod rig;
 pub mod sqlite;
 
+pub use wheat3dgs_cluster as cluster;
 pub use wheat3dgs_core::{geometry, store, text};
 pub use wheat3dgs_perceive as perceive;
 pub use wheat3dgs_phenotype as phenotype;

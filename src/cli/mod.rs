@@ -10,6 +10,7 @@ use wheat3dgs::config::Config;
 mod bench;
 mod cameras;
 mod check_config;
+mod cluster;
 mod daemon;
 mod detect;
 mod eval;
@@ -83,6 +84,11 @@ enum Command {
     /// database): one value per night with its 95 % interval, heads per night, skipped,
     /// degraded and jumping nights; `--report DIR` draws the growth curves.
     Season(season::Args),
+    /// The Slurm cluster of `[processing.slurm]` (`processing.backend = "slurm"`).
+    Cluster {
+        #[command(subcommand)]
+        what: cluster::ClusterCommand,
+    },
 }
 
 impl Cli {
@@ -136,6 +142,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Simulate(a) => simulate::run(a),
         Command::Traits(a) => traits::run(a),
         Command::Eval { what } => eval::run(what),
+        Command::Cluster { what } => cluster::run(what),
         Command::Train(a) => train::run(a, cli.quiet),
         Command::BenchSplat(a) => bench::run(a),
         Command::Detect(a) => detect::run(a),

@@ -25,6 +25,7 @@
 //! `[pipeline]` plus the scan's id, capture time, missing cameras and warnings.
 
 pub mod capture;
+pub mod cluster;
 pub mod demo;
 pub mod gate;
 pub mod ops;
@@ -986,9 +987,11 @@ pub fn run_blocking(
     config: &Path,
     mode: Mode,
     mqtt_url: Option<String>,
-    processor: Arc<dyn Processor>,
+    processor: Option<Arc<dyn Processor>>,
 ) -> Result<Option<ScanReport>, DaemonError> {
     let cfg = Config::load(config)?;
+    // Unless the caller plugs its own: the one `processing.backend` asks for.
+    let processor = processor.unwrap_or_else(|| process::processor_for(&cfg));
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .thread_name("wheatd")
@@ -1002,7 +1005,7 @@ pub fn run_blocking(
 
 /// `wheatd run`: the daemon until SIGTERM.
 pub fn cli_run(config: &Path, mqtt_url: Option<String>) -> Result<(), DaemonError> {
-    run_blocking(config, Mode::Run, mqtt_url, Arc::new(process::PipelineProcessor)).map(|_| ())
+    run_blocking(config, Mode::Run, mqtt_url, None).map(|_| ())
 }
 
 /// `wheatd scan`: one scan now; its report.
@@ -1011,7 +1014,7 @@ pub fn cli_scan(
     plot: Option<String>,
     mqtt_url: Option<String>,
 ) -> Result<ScanReport, DaemonError> {
-    run_blocking(config, Mode::ScanOnce { plot }, mqtt_url, Arc::new(process::PipelineProcessor))?
+    run_blocking(config, Mode::ScanOnce { plot }, mqtt_url, None)?
         .ok_or_else(|| DaemonError::Failed("the scan gave no report".into()))
 }
 

@@ -30,6 +30,37 @@ pub struct ProcessJob {
     /// Frames the capture quality gate rejected (from the dataset's `capture.json`).
     pub frames_rejected: Vec<crate::pipeline::summary::RejectedFrame>,
     pub warnings: Vec<String>,
+    /// `wheatd reprocess`'s run id (`None` for the night's own processing).
+    pub result_version: Option<String>,
+}
+
+/// What a processor may use of the daemon while it works on a blocking thread: the state
+/// database's path (it opens its own connection), the event channel and the stop flag. It
+/// holds no reference to the daemon itself, so a stop never waits for processing.
+#[derive(Clone, Debug)]
+pub struct JobHost {
+    pub db_path: PathBuf,
+    pub events: Option<crate::publish::EventSender>,
+    pub stop: Arc<std::sync::atomic::AtomicBool>,
+}
+
+impl JobHost {
+    /// A host without a broker (`wheatd reprocess` publishes at the end, tests).
+    pub fn offline(db_path: PathBuf) -> JobHost {
+        JobHost { db_path, events: None, stop: Arc::default() }
+    }
+
+    /// Logs an event and publishes it (best effort).
+    pub fn event(&self, kind: &str, severity: Severity, message: String) {
+        match severity {
+            Severity::Error => tracing::error!(kind, "{message}"),
+            Severity::Warning => tracing::warn!(kind, "{message}"),
+            Severity::Info => tracing::info!(kind, "{message}"),
+        }
+        if let Some(tx) = &self.events {
+            let _ = tx.publish_event(crate::publish::EventPayload::new(kind, severity, message));
+        }
+    }
 }
 
 /// The frames the quality gate rejected, as `finalize_capture` wrote them into
@@ -60,7 +91,24 @@ pub struct ProcessDone {
 /// The processing step of the daemon (the pipeline in production; tests may plug another).
 pub trait Processor: Send + Sync {
     /// Processes `job.dataset` into `job.result`; the error is one line.
-    fn process(&self, cfg: &crate::config::Config, job: &ProcessJob) -> Result<ProcessDone, String>;
+    fn process(
+        &self,
+        cfg: &crate::config::Config,
+        job: &ProcessJob,
+        host: &JobHost,
+    ) -> Result<ProcessDone, String>;
+}
+
+/// The processor `processing.backend` asks for: the pipeline here, or a Slurm cluster with the
+/// pipeline here as its fallback.
+pub fn processor_for(cfg: &crate::config::Config) -> Arc<dyn Processor> {
+    let local: Arc<dyn Processor> = Arc::new(PipelineProcessor);
+    match (&cfg.processing.backend, &cfg.processing.slurm) {
+        (crate::config::ProcessingBackend::Slurm, Some(s)) => {
+            Arc::new(super::cluster::SlurmProcessor::new(s.clone(), local))
+        }
+        _ => local,
+    }
 }
 
 fn parse_time(s: Option<&str>) -> OffsetDateTime {
@@ -117,6 +165,12 @@ async fn process_inner(
                         cameras_missing: scan.cameras_missing.clone(),
                         frames_rejected: rejected_frames_of(&scan.dataset),
                         warnings: scan.warnings.clone(),
+                        result_version: None,
+                    };
+                    let host = JobHost {
+                        db_path: ctx.db(|db| Ok(db.path().to_path_buf()))?,
+                        events: Some(ctx.publisher.event_sender()),
+                        stop: ctx.stop.clone(),
                     };
                     let processor = ctx.processor.clone();
                     let cfg = ctx.cfg.clone();
@@ -124,7 +178,7 @@ async fn process_inner(
                     let t = std::time::Instant::now();
                     let r = tokio::task::spawn_blocking(move || {
                         let _e = pspan.enter();
-                        processor.process(&cfg, &job)
+                        processor.process(&cfg, &job, &host)
                     })
                     .await
                     .unwrap_or_else(|e| Err(format!("processing panicked: {e}")));
@@ -209,7 +263,12 @@ pub(super) fn season_of(ctx: &Ctx, plot_id: &str) -> Option<crate::pipeline::sea
 pub struct PipelineProcessor;
 
 impl Processor for PipelineProcessor {
-    fn process(&self, cfg: &crate::config::Config, job: &ProcessJob) -> Result<ProcessDone, String> {
+    fn process(
+        &self,
+        cfg: &crate::config::Config,
+        job: &ProcessJob,
+        _host: &JobHost,
+    ) -> Result<ProcessDone, String> {
         let mut opts = crate::pipeline::ProcessOptions::from_pipeline_config(&cfg.pipeline)
             .map_err(|e| e.to_string())?;
         opts.rig_id = cfg.rig.id.clone();
@@ -219,6 +278,7 @@ impl Processor for PipelineProcessor {
         opts.cameras_missing = job.cameras_missing.clone();
         opts.frames_rejected = job.frames_rejected.clone();
         opts.warnings = job.warnings.clone();
+        opts.result_version = job.result_version.clone();
         let out = crate::pipeline::process(&job.dataset, &job.result, &opts).map_err(|e| e.to_string())?;
         Ok(ProcessDone { stages: out.ran(), summary: out.summary })
     }

@@ -11,6 +11,9 @@
 //!   processing.
 //! - `positions`: one row per rig position whose frames are all on disk (committed after the
 //!   images are written and fsynced), with the capture metadata as JSON.
+//! - `cluster_jobs`: one row per Slurm submission of a plot scan (`processing.backend =
+//!   "slurm"`): attempt, job id, staged folder and the last state seen, so that a restarted
+//!   daemon tracks the job it submitted instead of submitting again.
 //!
 //! Every state change is one transaction, so a SIGKILL leaves either the old or the new state.
 
@@ -23,9 +26,31 @@ use super::DaemonError;
 
 /// Steps from each older schema to the current one (`crate::sqlite::open_migrated`): version 2
 /// records which plots a run asked for, so that a manual scan cut short by a crash resumes.
-const MIGRATIONS: &[&str] = &["ALTER TABLE runs ADD COLUMN plots TEXT;"];
+/// Version 3 records the Slurm jobs of plot scans (`cluster_jobs`).
+const MIGRATIONS: &[&str] = &["ALTER TABLE runs ADD COLUMN plots TEXT;", CLUSTER_JOBS];
 
-const CREATE: &str = "
+/// The `cluster_jobs` table (a macro, so that `CREATE` can `concat!` it).
+macro_rules! cluster_jobs_sql {
+    () => {
+        "
+CREATE TABLE cluster_jobs (
+    scan_id      TEXT NOT NULL,
+    plot_id      TEXT NOT NULL,
+    attempt      INTEGER NOT NULL,
+    job_id       TEXT NOT NULL,
+    stage        TEXT NOT NULL,
+    state        TEXT NOT NULL,
+    detail       TEXT,
+    submitted_at TEXT NOT NULL,
+    updated_at   TEXT NOT NULL,
+    PRIMARY KEY (scan_id, plot_id, attempt)
+);"
+    };
+}
+const CLUSTER_JOBS: &str = cluster_jobs_sql!();
+
+const CREATE: &str = concat!(
+    "
 CREATE TABLE runs (
     scan_id     TEXT PRIMARY KEY,
     occurrence  TEXT,
@@ -60,7 +85,31 @@ CREATE TABLE positions (
     meta        TEXT NOT NULL,
     PRIMARY KEY (scan_id, plot_id, position)
 );
-";
+",
+    cluster_jobs_sql!()
+);
+
+/// One Slurm submission of a plot scan (a row of `cluster_jobs`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ClusterJob {
+    pub scan_id: String,
+    pub plot_id: String,
+    /// 1 for the first submission.
+    pub attempt: u32,
+    pub job_id: String,
+    /// The staged folder on the shared file system.
+    pub stage: PathBuf,
+    /// The last state seen (`PENDING`, `RUNNING`, `COMPLETED`, `FAILED`, `CANCELLED`, ...).
+    pub state: String,
+    /// Why it ended, when it failed.
+    pub detail: Option<String>,
+}
+
+/// States after which a cluster job will not change any more (Slurm's terminal states, and
+/// `FETCHED` once its result is home).
+pub fn cluster_state_is_final(state: &str) -> bool {
+    !matches!(state, "PENDING" | "RUNNING" | "COMPLETING")
+}
 
 /// Where a plot scan is in its life.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -426,6 +475,56 @@ impl StateDb {
     /// asked for the plot, from the one that first scanned it on, with its summary or the
     /// reason it has none. Runs still in progress for the plot (capturing, processing, or
     /// not reached yet in a run that has not finished) are left out: they are not a night yet.
+    /// Records a submission, or a new state of one (same scan, plot and attempt).
+    pub fn save_cluster_job(&self, j: &ClusterJob) -> Result<(), DaemonError> {
+        let now = now_rfc3339();
+        self.conn
+            .execute(
+                "INSERT INTO cluster_jobs (scan_id, plot_id, attempt, job_id, stage, state, detail, submitted_at, updated_at)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?8)
+                 ON CONFLICT (scan_id, plot_id, attempt) DO UPDATE SET
+                     job_id = excluded.job_id, state = excluded.state, detail = excluded.detail,
+                     updated_at = excluded.updated_at",
+                params![
+                    j.scan_id,
+                    j.plot_id,
+                    j.attempt,
+                    j.job_id,
+                    j.stage.to_string_lossy(),
+                    j.state,
+                    j.detail,
+                    now
+                ],
+            )
+            .map_err(|e| self.err("cannot record cluster job", e))?;
+        Ok(())
+    }
+
+    /// Every submission of a plot scan, first attempt first.
+    pub fn cluster_jobs(&self, scan_id: &str, plot_id: &str) -> Result<Vec<ClusterJob>, DaemonError> {
+        let mut stmt = self
+            .conn
+            .prepare(
+                "SELECT scan_id, plot_id, attempt, job_id, stage, state, detail FROM cluster_jobs
+                 WHERE scan_id = ?1 AND plot_id = ?2 ORDER BY attempt",
+            )
+            .map_err(|e| self.err("cannot read cluster jobs", e))?;
+        let rows = stmt
+            .query_map(params![scan_id, plot_id], |r| {
+                Ok(ClusterJob {
+                    scan_id: r.get(0)?,
+                    plot_id: r.get(1)?,
+                    attempt: r.get(2)?,
+                    job_id: r.get(3)?,
+                    stage: PathBuf::from(r.get::<_, String>(4)?),
+                    state: r.get(5)?,
+                    detail: r.get(6)?,
+                })
+            })
+            .map_err(|e| self.err("cannot read cluster jobs", e))?;
+        rows.collect::<Result<Vec<_>, _>>().map_err(|e| self.err("cannot read cluster jobs", e))
+    }
+
     pub fn season_nights(
         &self,
         plot_id: &str,

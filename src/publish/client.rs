@@ -245,6 +245,41 @@ impl std::fmt::Debug for Publisher {
     }
 }
 
+/// Publishes events to the publisher's task; cheap to clone, usable from blocking threads.
+#[derive(Clone, Debug)]
+pub struct EventSender {
+    requests: mpsc::Sender<Request>,
+}
+
+impl EventSender {
+    /// See [`Publisher::publish_event`].
+    pub fn publish_event(&self, event: EventPayload) -> Result<()> {
+        match self.requests.try_send(Request::Event(event)) {
+            Ok(()) => Ok(()),
+            Err(mpsc::error::TrySendError::Full(Request::Event(event)))
+                if kinds::is_recorded(&event.kind) =>
+            {
+                let tx = self.requests.clone();
+                match tokio::runtime::Handle::try_current() {
+                    Ok(rt) => {
+                        rt.spawn(async move {
+                            let _ = tx.send(Request::Event(event)).await;
+                        });
+                        Ok(())
+                    }
+                    // Outside a runtime (a blocking thread of the daemon's): wait here.
+                    Err(_) => tx.blocking_send(Request::Event(event)).map_err(|_| PublishError::Stopped),
+                }
+            }
+            Err(mpsc::error::TrySendError::Full(_)) => {
+                tracing::warn!("MQTT request queue full: event dropped");
+                Ok(())
+            }
+            Err(mpsc::error::TrySendError::Closed(_)) => Err(PublishError::Stopped),
+        }
+    }
+}
+
 impl Publisher {
     /// Opens the outbox and starts the client task on the current Tokio runtime. Returns the
     /// handle and the receiver of valid `cmd/scan` commands.
@@ -369,29 +404,13 @@ impl Publisher {
     /// ([`kinds::RECORDED`]) is never dropped: it goes to the outbox, and when the queue is
     /// full a task waits for room (ordering among such events is then not kept).
     pub fn publish_event(&self, event: EventPayload) -> Result<()> {
-        match self.requests.try_send(Request::Event(event)) {
-            Ok(()) => Ok(()),
-            Err(mpsc::error::TrySendError::Full(Request::Event(event)))
-                if kinds::is_recorded(&event.kind) =>
-            {
-                let tx = self.requests.clone();
-                match tokio::runtime::Handle::try_current() {
-                    Ok(rt) => {
-                        rt.spawn(async move {
-                            let _ = tx.send(Request::Event(event)).await;
-                        });
-                        Ok(())
-                    }
-                    // Outside a runtime (a blocking thread of the daemon's): wait here.
-                    Err(_) => tx.blocking_send(Request::Event(event)).map_err(|_| PublishError::Stopped),
-                }
-            }
-            Err(mpsc::error::TrySendError::Full(_)) => {
-                tracing::warn!("MQTT request queue full: event dropped");
-                Ok(())
-            }
-            Err(mpsc::error::TrySendError::Closed(_)) => Err(PublishError::Stopped),
-        }
+        self.event_sender().publish_event(event)
+    }
+
+    /// A handle that publishes events from elsewhere (a processing thread), as
+    /// [`publish_event`](Self::publish_event).
+    pub fn event_sender(&self) -> EventSender {
+        EventSender { requests: self.requests.clone() }
     }
 
     /// Sets the figures of the next periodic `stats` message (`outbox_len` is filled in by the

@@ -30,7 +30,7 @@ pub mod payload;
 pub mod topics;
 
 pub use broker::BrokerUrl;
-pub use client::{Credentials, Link, Publisher, PublisherOptions};
+pub use client::{Credentials, EventSender, Link, Publisher, PublisherOptions};
 pub use command::ScanCommand;
 pub use error::{PublishError, Result};
 pub use homeassistant::{Discovery, DiscoveryPlot};

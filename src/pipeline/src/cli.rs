@@ -58,6 +58,11 @@ pub struct ProcessArgs {
     /// Capture time, RFC 3339 (default: the newest image's modification time).
     #[arg(long)]
     pub captured_at: Option<String>,
+    /// The scan's `job.json` (`wheat3dgs.process-job/1`, what the daemon writes for a cluster
+    /// job): rig and scan ids, capture time, missing cameras, rejected frames, warnings and the
+    /// result version of a reprocessing run.
+    #[arg(long, conflicts_with_all = ["rig_id", "scan_id", "captured_at"])]
+    pub job: Option<PathBuf>,
     #[command(flatten)]
     pub resolution: ResolutionArgs,
 }
@@ -186,6 +191,9 @@ pub fn options_from_args(a: &ProcessArgs) -> Result<ProcessOptions, PipelineErro
     if let Some(s) = &a.scan_id {
         wheat3dgs_core::ids::check_id("--scan-id", s).map_err(|e| opt_err(e.to_string()))?;
         o.scan_id = Some(s.clone());
+    }
+    if let Some(j) = &a.job {
+        super::job::JobFile::read(j)?.apply(&mut o);
     }
     wheat3dgs_core::ids::check_id("rig id", &o.rig_id).map_err(|e| opt_err(e.to_string()))?;
     if let Some(t) = &a.captured_at {

@@ -29,6 +29,7 @@
 pub mod budget;
 pub mod cli;
 pub mod config;
+pub mod job;
 pub mod manifest;
 pub mod metrics;
 pub mod report;
@@ -179,6 +180,8 @@ pub struct ProcessOptions {
     pub seed: u64,
     /// Redo every stage even when its outputs are intact.
     pub force: bool,
+    /// `wheatd reprocess`'s run id: goes into the summary (`result_version`, `msg_id`).
+    pub result_version: Option<String>,
 }
 
 impl ProcessOptions {
@@ -210,6 +213,7 @@ impl ProcessOptions {
             head_cloud: HeadCloud::default(),
             seed,
             force: false,
+            result_version: None,
         }
     }
 
@@ -850,6 +854,10 @@ impl Run<'_> {
             },
             warnings,
         })?;
+        let s = match &self.opts.result_version {
+            Some(v) => s.with_result_version(v),
+            None => s,
+        };
         s.write_json(self.out.join("summary.json"))?;
         Ok(vec![(Root::Result, "summary.json".to_string())])
     }

@@ -188,6 +188,10 @@ pub struct PlotSummary {
     pub anova: AnovaTraits,
     pub quality: Quality,
     pub warnings: Vec<String>,
+    /// The reprocessing run that made this result (`wheatd reprocess`: a new result folder
+    /// and `msg_id` `<rig>:<scan>:<plot>:<version>` per run); absent for the night's own.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub result_version: Option<String>,
 }
 
 /// The stable message id of a plot summary: the same rig, scan and plot always give the same
@@ -243,7 +247,21 @@ impl PlotSummary {
             anova: input.anova.into(),
             quality: input.quality,
             warnings: input.warnings,
+            result_version: None,
         })
+    }
+
+    /// The same summary as the result of reprocessing run `version`: its own `msg_id`
+    /// (`<rig>:<scan>:<plot>:<version>`), so consumers keep it beside the night's own.
+    pub fn with_result_version(mut self, version: &str) -> PlotSummary {
+        if let Some(old) = &self.result_version {
+            if let Some(base) = self.msg_id.strip_suffix(&format!(":{old}")) {
+                self.msg_id = base.to_string();
+            }
+        }
+        self.msg_id = format!("{}:{version}", self.msg_id);
+        self.result_version = Some(version.to_string());
+        self
     }
 
     /// The MQTT payload: compact JSON.
