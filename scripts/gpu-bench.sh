@@ -37,7 +37,7 @@ report = {
     "vulkan_device": bench["device"],
     "vulkan_error": bench["device_error"],
     "bench_splat": bench["rows"],
-    "train": {k: train[k] for k in ("backend", "device", "steps", "steps_per_s", "psnr", "ssim",
+    "train": {k: train[k] for k in ("backend", "device", "driver", "steps", "steps_per_s", "psnr", "ssim",
                                     "gaussians", "final_loss", "time_s", "peak_backend_bytes")},
     "wall_s": round(time.time() - started, 1),
 }

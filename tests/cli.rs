@@ -82,7 +82,19 @@ fn json_commands_print_one_document_with_their_figures() {
     let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/demo.toml");
     let cases: Vec<(Vec<&str>, Vec<(&str, Value)>)> = vec![
         (
-            vec!["train", tiny_dir(), "--out", &train_out, "--steps", "20", "--seed", "2", "--json"],
+            vec![
+                "train",
+                tiny_dir(),
+                "--out",
+                &train_out,
+                "--steps",
+                "20",
+                "--seed",
+                "2",
+                "--backend",
+                "cpu",
+                "--json",
+            ],
             vec![
                 ("/steps", 20.into()),
                 ("/seed", 2.into()),
@@ -121,8 +133,20 @@ fn json_commands_print_one_document_with_their_figures() {
     // The train document is metrics.json as written.
     let m: Value =
         serde_json::from_slice(&std::fs::read(Path::new(&train_out).join("metrics.json")).unwrap()).unwrap();
-    let o =
-        wheatd(&["train", tiny_dir(), "--out", &train_out, "--steps", "20", "--seed", "2", "--json", "-q"]);
+    let o = wheatd(&[
+        "train",
+        tiny_dir(),
+        "--out",
+        &train_out,
+        "--steps",
+        "20",
+        "--seed",
+        "2",
+        "--backend",
+        "cpu",
+        "--json",
+        "-q",
+    ]);
     let v = one_json(&o);
     assert_eq!(v["held_out"], m["held_out"]);
     assert_eq!(v["final_loss"], m["final_loss"]);
@@ -170,13 +194,10 @@ fn device_with_the_cpu_backend_exits_2() {
     let want = "--device applies to the vulkan backend; --backend cpu was chosen";
     let cases: Vec<Vec<&str>> = vec![
         vec!["train", nope, "--out", out, "--backend", "cpu", "--device", "0"],
-        // cpu is train's default backend.
-        vec!["train", nope, "--out", out, "--device", "auto"],
         vec!["segment", nope, nope, "--backend", "cpu", "--device", "0"],
+        // cpu is segment's default backend (train's and process's is auto, which takes --device).
         vec!["segment", nope, nope, "--device", "gpu"],
         vec!["process", nope, "--out", out, "--backend", "cpu", "--device", "0"],
-        // cpu is process's default backend without a config.
-        vec!["process", nope, "--out", out, "--device", "auto"],
     ];
     for args in cases {
         let o = wheatd(&args);

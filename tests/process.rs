@@ -343,6 +343,75 @@ fn same_seed_gives_the_same_result_bytes() {
     }
 }
 
+/// The Vulkan device lost mid-training (injected through `WHEAT3DGS_VK_FAULT` into `wheatd
+/// process --backend vulkan` on lavapipe): the plot is trained again from the start on the
+/// CPU, and since the CPU backend is deterministic the result is the CPU run's byte for byte;
+/// the summary carries a warning and `gpu_fallback`, metrics.json says the CPU trained.
+#[test]
+fn a_vulkan_device_lost_mid_training_retrains_the_plot_on_the_cpu_to_the_same_result() {
+    if std::env::var("WHEAT_SKIP_VULKAN").as_deref() == Ok("1") {
+        eprintln!("note: WHEAT_SKIP_VULKAN=1, skipping this Vulkan test");
+        return;
+    }
+    let (cpu, cpu_outcome) = first_run();
+    let out = tmp_root().join("device-lost");
+    let o = Command::new(env!("CARGO_BIN_EXE_wheatd"))
+        .args(["process", tiny().to_str().unwrap(), "--out", out.to_str().unwrap()])
+        .args(["--steps", &STEPS.to_string(), "--seed", "1", "--backend", "vulkan", "-q"])
+        .args(["--scan-id", "scan-1", "--rig-id", "test-rig", "--captured-at", "2026-06-01T22:00:00Z"])
+        .env("WHEAT3DGS_VK_FAULT", "device_lost_after_submits:40")
+        .env("RUST_LOG", "error")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    // The one error line of the loss, then nothing else at level error.
+    let lines: Vec<&str> = err.lines().filter(|l| l.contains("ERROR")).collect();
+    assert_eq!(lines.len(), 1, "{err}");
+    assert!(
+        lines[0].contains("ERROR_DEVICE_LOST")
+            && lines[0].contains("training again from the start on the CPU backend"),
+        "{err}"
+    );
+    for f in ["train/gaussians.ply", "gaussians.ply", "heads.csv", "rows.csv"] {
+        assert!(
+            std::fs::read(cpu.join(f)).unwrap() == std::fs::read(out.join(f)).unwrap(),
+            "{f} differs from the CPU run's"
+        );
+    }
+    let s = PlotSummary::read(out.join("summary.json")).unwrap();
+    let f = s.gpu_fallback.as_ref().expect("summary.gpu_fallback");
+    assert!(f.device.contains("llvmpipe") && f.step >= 1 && f.error.contains("ERROR_DEVICE_LOST"), "{f:?}");
+    let want = format!(
+        "Vulkan device {:?} lost at step {}: the plot was trained again on the cpu backend",
+        f.device, f.step
+    );
+    assert_eq!(s.warnings.iter().filter(|w| **w == want).count(), 1, "{:?}", s.warnings);
+    assert_eq!(
+        (s.rows.clone(), s.quality.clone()),
+        (cpu_outcome.summary.rows.clone(), cpu_outcome.summary.quality.clone())
+    );
+    let msg = s.gpu_fallback_message().unwrap();
+    assert!(
+        msg.starts_with("scan scan-1 of plot sim-tiny-1: Vulkan device")
+            && msg.contains("trained again on the CPU"),
+        "{msg}"
+    );
+    // The CPU run's summary has neither.
+    assert!(
+        cpu_outcome.summary.gpu_fallback.is_none() && cpu_outcome.summary.gpu_fallback_message().is_none()
+    );
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(
+        (&m["train"]["backend"], &m["train"]["device"]),
+        (&"cpu".into(), &serde_json::Value::Null),
+        "{m}"
+    );
+    assert_eq!(m["train"]["gpu_fallback"]["device"].as_str(), Some(f.device.as_str()), "{m}");
+    assert!(!std::fs::read_to_string(cpu.join("summary.json")).unwrap().contains("gpu_fallback"));
+}
+
 fn wheatd(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_wheatd")).args(args).env("RUST_LOG", "error").output().unwrap()
 }

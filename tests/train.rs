@@ -12,7 +12,7 @@ use wheat3dgs::splat::loss::psnr;
 use wheat3dgs::splat::train::{
     images::to_f32, initial_gaussians, Backend, CpuBackend, TrainConfig, Trainer, VulkanBackend,
 };
-use wheat3dgs::splat::vulkan::{DeviceSelector, VulkanContext};
+use wheat3dgs::splat::vulkan::{DeviceKind, DeviceSelector, VulkanContext};
 use wheat3dgs::store::dataset::Dataset;
 use wheat3dgs::store::masks::ViewMasks;
 
@@ -162,6 +162,147 @@ fn cli_trains_with_the_vulkan_backend() {
     assert!(out.join("gaussians.ply").exists());
 }
 
+/// `--backend auto` on this machine (lavapipe, no GPU): trains on the CPU; `--backend vulkan`
+/// on lavapipe trains there and records device and driver; auto with `--device` naming
+/// lavapipe is a one-line error. On a machine with a GPU, auto must pick it instead.
+#[test]
+fn backend_auto_counts_lavapipe_as_no_gpu_and_vulkan_trains_on_it_when_asked() {
+    use wheat3dgs::splat::train::{resolve_backend, BackendKind};
+    use wheat3dgs::splat::vulkan::devices;
+    if !vulkan_wanted() {
+        return;
+    }
+    let list = devices().expect("a Vulkan loader and device (lavapipe) for this test");
+    let gpu = list.iter().find(|d| d.kind.is_gpu() && d.unsuitable.is_none());
+    let (auto, sel) = resolve_backend(BackendKind::Auto, &DeviceSelector::Auto).unwrap();
+    match gpu {
+        None => assert_eq!((auto, sel), (BackendKind::Cpu, DeviceSelector::Auto), "{list:?}"),
+        Some(g) => assert_eq!((auto, sel), (BackendKind::Vulkan, DeviceSelector::Index(g.index)), "{list:?}"),
+    }
+    let Some(lavapipe) = list.iter().find(|d| d.kind == DeviceKind::Cpu && d.unsuitable.is_none()) else {
+        eprintln!("note: no CPU Vulkan device (lavapipe) here; only auto was checked");
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let metrics = |out: &Path| -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap()
+    };
+    let t = tiny().to_str().unwrap();
+    let index = lavapipe.index.to_string();
+    // The default backend is auto.
+    let out = dir.path().join("auto");
+    let o = wheatd(&["train", t, "--out", out.to_str().unwrap(), "--steps", "3", "-q"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let m = metrics(&out);
+    if gpu.is_none() {
+        assert_eq!(
+            (&m["backend"], &m["device"], &m["driver"]),
+            (&"cpu".into(), &None::<String>.into(), &None::<String>.into()),
+            "{m}"
+        );
+    }
+    let out = dir.path().join("vulkan");
+    let o = wheatd(&[
+        "train",
+        t,
+        "--out",
+        out.to_str().unwrap(),
+        "--steps",
+        "3",
+        "--backend",
+        "vulkan",
+        "--device",
+        &index,
+        "-q",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let m = metrics(&out);
+    assert_eq!(
+        (m["backend"].as_str(), m["device"].as_str()),
+        (Some("vulkan"), Some(lavapipe.name.as_str())),
+        "{m}"
+    );
+    assert_eq!(m["driver"].as_str(), Some(lavapipe.driver.as_str()), "{m}");
+    assert!(!lavapipe.driver.is_empty(), "lavapipe reports its driver (Vulkan 1.2+): {lavapipe}");
+    let out = dir.path().join("auto-lavapipe");
+    let o = wheatd(&[
+        "train",
+        t,
+        "--out",
+        out.to_str().unwrap(),
+        "--steps",
+        "3",
+        "--backend",
+        "auto",
+        "--device",
+        &index,
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains("not a GPU") && err.contains("--backend vulkan"), "{err}");
+    assert_eq!(err.lines().filter(|l| l.starts_with("error:")).count(), 1, "{err}");
+    assert!(!out.join("gaussians.ply").exists());
+}
+
+/// A Vulkan device lost mid-training (injected after a few submissions): the trainer stops
+/// at that step with the typed error, the device stays lost, and `wheatd train` says so in
+/// one line and writes no model (the pipeline's CPU retraining is in tests/process.rs).
+#[test]
+fn a_lost_vulkan_device_stops_training_at_its_step_with_a_one_line_error() {
+    use wheat3dgs::splat::train::TrainError;
+    if !vulkan_wanted() {
+        return;
+    }
+    let cfg = TrainConfig { seed: 1, ..TrainConfig::for_steps(30) };
+    let ds = Dataset::open(tiny()).unwrap();
+    let init = initial_gaussians(&ds, &cfg).unwrap();
+    let ctx = VulkanContext::new(&DeviceSelector::Auto).expect("a Vulkan device (lavapipe) for this test");
+    let b = VulkanBackend::new(&ctx, init.gaussians, cfg.adam).unwrap();
+    let mut t = Trainer::new(ds, cfg.clone(), b).unwrap();
+    for _ in 0..3 {
+        t.step().unwrap();
+    }
+    assert!(ctx.submissions() >= 3, "{} submissions in 3 steps", ctx.submissions());
+    ctx.inject_device_lost_after(0);
+    for step in [4, 5] {
+        let e = t.step().unwrap_err();
+        assert!(e.is_device_lost(), "{e}");
+        assert!(matches!(e, TrainError::Backend { step: s, .. } if s == step), "{e:?}");
+        assert!(e.to_string().contains("ERROR_DEVICE_LOST"), "{e}");
+    }
+    // Other errors are not a lost device.
+    assert!(!TrainError::Diverged { step: 3, what: "loss".into() }.is_device_lost());
+
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("lost");
+    let run = |fault: &str| {
+        Command::new(env!("CARGO_BIN_EXE_wheatd"))
+            .args(["train", tiny().to_str().unwrap(), "--out", out.to_str().unwrap(), "--steps", "20"])
+            .args(["--backend", "vulkan", "-q"])
+            .env("WHEAT3DGS_VK_FAULT", fault)
+            .env("RUST_LOG", "error")
+            .output()
+            .unwrap()
+    };
+    let o = run("device_lost_after_submits:10");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+    assert!(
+        err.contains("training step ")
+            && err.contains("on Vulkan device")
+            && err.contains("ERROR_DEVICE_LOST"),
+        "{err}"
+    );
+    assert!(!out.join("gaussians.ply").exists());
+    // A malformed value is refused, not ignored.
+    let o = run("device_lost_after:10");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains("WHEAT3DGS_VK_FAULT: expected device_lost_after_submits:N"), "{err}");
+    assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+}
+
 #[test]
 fn head_weighted_training_reads_the_view_masks_and_rejects_masks_of_another_size() {
     // A copy of `tiny` whose masks/ are the simulator's ground-truth masks.
@@ -287,7 +428,17 @@ fn two_runs_give_byte_identical_ply_files_whatever_the_thread_count() {
     for threads in ["1", "3"] {
         let out = dir.path().join(threads);
         let o = Command::new(env!("CARGO_BIN_EXE_wheatd"))
-            .args(["train", tiny().to_str().unwrap(), "--steps", "150", "--seed", "3", "--out"])
+            .args([
+                "train",
+                tiny().to_str().unwrap(),
+                "--steps",
+                "150",
+                "--seed",
+                "3",
+                "--backend",
+                "cpu",
+                "--out",
+            ])
             .arg(&out)
             .env("RAYON_NUM_THREADS", threads)
             .output()

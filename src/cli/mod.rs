@@ -163,14 +163,14 @@ pub fn stderr_colour() -> bool {
     std::io::IsTerminal::is_terminal(&std::io::stderr())
 }
 
-/// The Vulkan device that `--device` names for a command whose backend is `backend` (`cpu` or
-/// `vulkan`): `auto` when absent; a usage error when given with a backend that has no device.
+/// The Vulkan device that `--device` names for a command whose backend is `backend` (`cpu`,
+/// `vulkan` or `auto`): `auto` when absent; a usage error when given with `cpu`.
 pub fn vulkan_device(
     backend: &str,
     device: Option<&str>,
 ) -> anyhow::Result<wheat3dgs::splat::vulkan::DeviceSelector> {
     match device {
-        Some(_) if backend != "vulkan" => {
+        Some(_) if backend == "cpu" => {
             Err(usage(format!("--device applies to the vulkan backend; --backend {backend} was chosen")))
         }
         Some(d) => Ok(d.parse().unwrap_or_else(|e: std::convert::Infallible| match e {})),
@@ -219,5 +219,6 @@ mod tests {
         assert_eq!(vulkan_device("cpu", None).unwrap(), DeviceSelector::Auto);
         assert_eq!(vulkan_device("vulkan", Some("1")).unwrap(), DeviceSelector::Index(1));
         assert_eq!(vulkan_device("vulkan", None).unwrap(), DeviceSelector::Auto);
+        assert_eq!(vulkan_device("auto", Some("nvidia")).unwrap(), DeviceSelector::Name("nvidia".into()));
     }
 }

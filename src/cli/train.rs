@@ -19,12 +19,15 @@ pub struct Args {
     /// intervals, position learning-rate decay); densification stays every 100 steps.
     #[arg(long, default_value_t = wheat3dgs::splat::train::REFERENCE_STEPS)]
     pub steps: u64,
-    /// Compute backend: `cpu` (the reference implementation) or `vulkan` (the whole step on
-    /// a Vulkan device; without one it falls back to `cpu` with a warning).
-    #[arg(long, default_value = "cpu")]
+    /// Compute backend: `auto` (the default: a GPU if the machine has one, else `cpu`; a CPU
+    /// Vulkan device such as lavapipe counts as none), `cpu` (the reference implementation)
+    /// or `vulkan` (the whole step on any Vulkan device, lavapipe included; without one it
+    /// falls back to `cpu` with a warning). A device lost mid-training is an error.
+    #[arg(long, default_value = "auto")]
     pub backend: String,
-    /// Vulkan device for `--backend vulkan` (an error with `cpu`): `auto` (the default; prefers
-    /// a discrete GPU), an index or a name substring as listed in the error for a wrong value.
+    /// Vulkan device for `--backend vulkan` or `auto` (an error with `cpu`): `auto` (the
+    /// default; prefers a discrete GPU), an index or a name substring as listed in the error
+    /// for a wrong value; with `--backend auto` it must be a GPU.
     #[arg(long)]
     pub device: Option<String>,
     /// Hard cap on the number of Gaussians (edge memory budget); densification keeps the

@@ -7,6 +7,7 @@ use time::OffsetDateTime;
 
 use super::{PipelineError, ProcessOptions, ProcessOutcome, StageStatus};
 use crate::config::PipelineConfig;
+use wheat3dgs_splat::train::BackendKind;
 
 /// The flags of `wheatd process` (all optional; flags override the config file). The binary
 /// flattens them into its `process` subcommand, so the help texts below are the CLI's.
@@ -19,11 +20,13 @@ pub struct ProcessArgs {
     /// --config 2000, short enough for the CPU backend used then; the reference trains 15000).
     #[arg(long)]
     pub steps: Option<u64>,
-    /// Training backend: cpu or vulkan (default: the config's, else cpu).
+    /// Training backend: `auto` (a GPU if the machine has one, else cpu; lavapipe counts as
+    /// none), `cpu` or `vulkan` (any Vulkan device, lavapipe included). Default: the config's
+    /// pipeline.splat_backend, else auto.
     #[arg(long)]
     pub backend: Option<String>,
-    /// Vulkan device of the vulkan backend (an error with cpu): `auto` (the default; prefers a
-    /// discrete GPU), an index or a name substring.
+    /// Vulkan device of the vulkan and auto backends (an error with cpu): `auto` (the default;
+    /// prefers a discrete GPU), an index or a name substring (with auto it must be a GPU).
     #[arg(long)]
     pub device: Option<String>,
     /// Hard cap on the number of Gaussians.
@@ -133,8 +136,8 @@ pub fn options_from_args(a: &ProcessArgs) -> Result<ProcessOptions, PipelineErro
             }
             o
         }
-        // Without a config: the CPU reference trainer, 2000 steps.
-        None => ProcessOptions::new(2000, 0),
+        // Without a config: 2000 steps on a GPU if there is one, else the CPU reference.
+        None => ProcessOptions { backend: BackendKind::Auto, ..ProcessOptions::new(2000, 0) },
     };
     if let Some(s) = a.seed {
         o.seed = s;
@@ -154,7 +157,7 @@ pub fn options_from_args(a: &ProcessArgs) -> Result<ProcessOptions, PipelineErro
             b.parse().map_err(|e: wheat3dgs_splat::train::TrainError| opt_err(format!("--backend: {e}")))?;
     }
     if let Some(d) = &a.device {
-        if o.backend == wheat3dgs_splat::train::BackendKind::Cpu {
+        if o.backend == BackendKind::Cpu {
             return Err(opt_err("--device applies to the vulkan backend; --backend cpu was chosen".into()));
         }
         o.device = d.parse().unwrap_or_else(|e: std::convert::Infallible| match e {});
@@ -275,6 +278,35 @@ mod tests {
             let e = options_from_args(&a).unwrap_err().to_string();
             assert!(e.contains(want) && !e.contains('\n'), "{e}");
         }
+    }
+
+    /// `auto` is the backend without a config, of a config without `splat_backend`, and
+    /// parses from both; `--device` goes with auto and vulkan, not with cpu.
+    #[test]
+    fn the_default_backend_is_auto_and_takes_a_device() {
+        assert_eq!(options_from_args(&ProcessArgs::default()).unwrap().backend, BackendKind::Auto);
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("c.toml");
+        for (table, want) in [
+            ("[pipeline]\nsteps = 10\n", BackendKind::Auto),
+            ("[pipeline]\nsplat_backend = \"auto\"\n", BackendKind::Auto),
+            ("[pipeline]\nsplat_backend = \"vulkan\"\n", BackendKind::Vulkan),
+            ("[pipeline]\nsplat_backend = \"cpu\"\n", BackendKind::Cpu),
+        ] {
+            std::fs::write(&p, table).unwrap();
+            let o =
+                options_from_args(&ProcessArgs { config: Some(p.clone()), ..Default::default() }).unwrap();
+            assert_eq!(o.backend, want, "{table}");
+        }
+        let with = |backend: &str| ProcessArgs {
+            backend: Some(backend.into()),
+            device: Some("1".into()),
+            ..Default::default()
+        };
+        let dev = wheat3dgs_splat::vulkan::DeviceSelector::Index(1);
+        assert_eq!(options_from_args(&with("auto")).unwrap().device, dev);
+        assert_eq!(options_from_args(&with("vulkan")).unwrap().device, dev);
+        assert!(options_from_args(&with("cpu")).unwrap_err().to_string().starts_with("--device applies"));
     }
 
     /// Regression: `--steps` rebuilt the training config from the reference, so every run

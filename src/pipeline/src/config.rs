@@ -9,12 +9,16 @@ use wheat3dgs_core::ConfigIssue;
 /// same held-out PSNR (23.46 dB).
 pub const DEFAULT_HEAD_WEIGHT: f32 = 4.0;
 
-/// Splat training backend.
+/// Splat training backend (`pipeline.splat_backend`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum SplatBackend {
+    /// Any Vulkan device, a CPU one such as lavapipe included.
     Vulkan,
     Cpu,
+    /// A GPU if the machine has one (discrete > integrated > virtual), else the CPU; a CPU
+    /// Vulkan device (lavapipe) counts as none. The default.
+    Auto,
 }
 
 #[derive(Clone, Debug, Deserialize)]
@@ -67,7 +71,7 @@ pub struct PipelineConfig {
 impl Default for PipelineConfig {
     fn default() -> Self {
         Self {
-            splat_backend: SplatBackend::Vulkan,
+            splat_backend: SplatBackend::Auto,
             steps: 7000,
             max_gaussians: 0,
             seed: 0,

@@ -167,8 +167,10 @@ pub struct ProcessOptions {
     /// are written at the cameras' own.
     pub resolution: Resolution,
     pub train: TrainConfig,
+    /// `auto` is resolved once per [`process`] call ([`train::resolve_backend`]); a Vulkan
+    /// device lost mid-training retrains the plot on the CPU ([`train::train_dataset_or_cpu`]).
     pub backend: BackendKind,
-    /// The Vulkan device of the `vulkan` backend (`--device`; default `auto`).
+    /// The Vulkan device of the `vulkan` and `auto` backends (`--device`; default `auto`).
     pub device: wheat3dgs_splat::vulkan::DeviceSelector,
     pub segment: SegmentParams,
     pub traits: TraitParams,
@@ -253,6 +255,7 @@ pub fn backend_kind(b: SplatBackend) -> Result<BackendKind, TrainError> {
     match b {
         SplatBackend::Cpu => "cpu".parse(),
         SplatBackend::Vulkan => "vulkan".parse(),
+        SplatBackend::Auto => "auto".parse(),
     }
 }
 
@@ -443,8 +446,11 @@ pub fn process(dataset: &Path, out: &Path, opts: &ProcessOptions) -> Result<Proc
         return Err(PipelineError::Dataset(StoreError::invalid(dataset, "the COLMAP model lists no views")));
     }
     std::fs::create_dir_all(out).map_err(|e| StoreError::io(out, "cannot create result folder", e))?;
-    let mut run = Run { ds, out: out.to_path_buf(), opts, stages: Vec::new() };
     let _span = tracing::info_span!("process", dataset = %dataset.display()).entered();
+    // Resolved before the stages: the train stage's inputs name the backend that trains
+    // (`auto` on a machine without a GPU is `cpu`, so such results stay current).
+    let (backend, device) = train::resolve_backend(opts.backend, &opts.device)?;
+    let mut run = Run { ds, out: out.to_path_buf(), opts, backend, device, stages: Vec::new() };
 
     let dataset_files = run.dataset_inputs()?;
     let detect = run.stage(Stage::Detect, run.detect_inputs(&dataset_files)?, |r| r.detect())?;
@@ -510,6 +516,9 @@ struct Run<'a> {
     ds: Dataset,
     out: PathBuf,
     opts: &'a ProcessOptions,
+    /// `opts.backend` and `opts.device` with `auto` resolved.
+    backend: BackendKind,
+    device: wheat3dgs_splat::vulkan::DeviceSelector,
     stages: Vec<StageRun>,
 }
 
@@ -602,7 +611,7 @@ impl Run<'_> {
         v.push(self.plot_line().unwrap_or_else(|e| e.to_string()));
         v.push(format!("train {:?}", self.opts.train));
         v.push(format!("eval split {:?}", self.ds.eval_split()));
-        v.push(format!("backend {}", self.opts.backend.name()));
+        v.push(format!("backend {}", self.backend.name()));
         v
     }
 
@@ -678,18 +687,13 @@ impl Run<'_> {
         let reused = matches!(read_json(self.out.join("detect.json"))?, DetectRecord::Reused { .. });
         let cfg =
             TrainConfig { weight_masks: self.opts.train.weight_masks && !reused, ..self.opts.train.clone() };
-        let m = train::train_dataset(
-            self.ds.clone(),
-            &dir,
-            &cfg,
-            self.opts.backend,
-            &self.opts.device,
-            |s| {
-                if s.step % every == 0 || s.step == steps {
-                    tracing::info!(step = s.step, steps, loss = %wheat3dgs_core::text::significant(f64::from(s.loss), 4), gaussians = s.gaussians, "training");
-                }
-            },
-        )?;
+        // A lost Vulkan device: logged, and the plot trained again from the start on the CPU
+        // (`gpu_fallback` in train/metrics.json, then in the summary).
+        let m = train::train_dataset_or_cpu(self.ds.clone(), &dir, &cfg, self.backend, &self.device, |s| {
+            if s.step % every == 0 || s.step == steps {
+                tracing::info!(step = s.step, steps, loss = %wheat3dgs_core::text::significant(f64::from(s.loss), 4), gaussians = s.gaussians, "training");
+            }
+        })?;
         tracing::info!(gaussians = m.gaussians, psnr = ?m.psnr, ssim = ?m.ssim, "trained");
         let mut outs = vec![
             (Root::Result, "train/gaussians.ply".to_string()),
@@ -823,12 +827,17 @@ impl Run<'_> {
         if unmeasured > 0 {
             warnings.push(format!("{unmeasured} of {} heads could not be measured", records.len()));
         }
-        {
-            let b = &tm.backend;
-            if b != self.opts.backend.name() {
-                warnings
-                    .push(format!("trained on the {b} backend ({} was asked for)", self.opts.backend.name()));
-            }
+        match &tm.gpu_fallback {
+            Some(f) => warnings.push(format!(
+                "Vulkan device {:?} lost at step {}: the plot was trained again on the {} backend",
+                f.device, f.step, tm.backend
+            )),
+            None if tm.backend != self.backend.name() => warnings.push(format!(
+                "trained on the {} backend ({} was asked for)",
+                tm.backend,
+                self.backend.name()
+            )),
+            None => {}
         }
         let scan_id = self.scan_id();
         let plot_id = self.plot_id();
@@ -850,6 +859,7 @@ impl Run<'_> {
             },
             warnings,
         })?;
+        let s = PlotSummary { gpu_fallback: tm.gpu_fallback.clone(), ..s };
         s.write_json(self.out.join("summary.json"))?;
         Ok(vec![(Root::Result, "summary.json".to_string())])
     }

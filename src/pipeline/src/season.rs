@@ -690,6 +690,7 @@ mod tests {
             anova: AnovaTraits::default(),
             quality: Quality { cameras_missing: missing, ..Quality::default() },
             warnings: vec![],
+            gpu_fallback: None,
         }
     }
 

@@ -188,6 +188,11 @@ pub struct PlotSummary {
     pub anova: AnovaTraits,
     pub quality: Quality,
     pub warnings: Vec<String>,
+    /// Set when training began on a Vulkan device that was lost and the plot was trained
+    /// again from the start on the CPU (the daemon publishes a `gpu_fallback` event for it);
+    /// absent otherwise, and in summaries from before it existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gpu_fallback: Option<wheat3dgs_splat::train::GpuFallback>,
 }
 
 /// The stable message id of a plot summary: the same rig, scan and plot always give the same
@@ -243,7 +248,19 @@ impl PlotSummary {
             anova: input.anova.into(),
             quality: input.quality,
             warnings: input.warnings,
+            gpu_fallback: None,
         })
+    }
+
+    /// The message of the daemon's `gpu_fallback` event for this summary (`None` when its
+    /// plot trained where it was meant to): which device was lost, at which step, and that
+    /// the plot was trained again on the CPU.
+    pub fn gpu_fallback_message(&self) -> Option<String> {
+        let f = self.gpu_fallback.as_ref()?;
+        Some(format!(
+            "scan {} of plot {}: Vulkan device {:?} lost at step {}; the plot was trained again on the CPU backend ({})",
+            self.scan_id, self.plot_id, f.device, f.step, f.error
+        ))
     }
 
     /// The MQTT payload: compact JSON.

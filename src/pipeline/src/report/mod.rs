@@ -715,6 +715,8 @@ mod tests {
         let train = TrainMetrics {
             backend: "cpu".into(),
             device: None,
+            driver: None,
+            gpu_fallback: None,
             seed: 1,
             steps: 10,
             psnr: None,

@@ -155,6 +155,7 @@ mod tests {
                 anova: AnovaTraits::default(),
                 quality: Quality::default(),
                 warnings: vec![],
+                gpu_fallback: None,
             }))
         };
         NightInput { scan_id: format!("s{k}"), started_at: at, trigger: "schedule".into(), result }

@@ -30,6 +30,9 @@ pub enum BackendError {
     /// A failure of the Vulkan device or its kernels.
     #[error("vulkan: {0}")]
     Device(String),
+    /// The Vulkan device was lost (`VK_ERROR_DEVICE_LOST`): the run cannot go on on it.
+    #[error("vulkan: {0}")]
+    DeviceLost(String),
 }
 
 /// Densification statistics accumulated by [`Backend::backward`] since the last

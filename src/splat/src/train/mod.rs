@@ -93,8 +93,31 @@ pub enum TrainError {
     Diverged { step: u64, what: String },
     #[error("{0}")]
     Ply(#[from] PlyError),
-    #[error("vulkan: {0}")]
+    /// (Transparent: its text says it is about Vulkan, and an error chain printed in full
+    /// would repeat it.)
+    #[error(transparent)]
     Vulkan(#[from] crate::vulkan::VulkanError),
+    /// The Vulkan device trained on was lost (`VK_ERROR_DEVICE_LOST`); see
+    /// [`train_dataset_or_cpu`] for the run that goes on on the CPU.
+    #[error("training step {step} on Vulkan device {device:?}: {detail}")]
+    DeviceLost { device: String, step: u64, detail: String },
+}
+
+impl TrainError {
+    /// The step and message of a lost Vulkan device, wherever in a run it surfaced.
+    fn lost_device(&self) -> Option<(u64, String)> {
+        match self {
+            TrainError::Backend { step, err: BackendError::DeviceLost(m) } => Some((*step, m.clone())),
+            TrainError::Vulkan(e @ crate::vulkan::VulkanError::DeviceLost { .. }) => Some((0, e.to_string())),
+            TrainError::DeviceLost { step, detail, .. } => Some((*step, detail.clone())),
+            _ => None,
+        }
+    }
+
+    /// Whether the run failed because its Vulkan device was lost.
+    pub fn is_device_lost(&self) -> bool {
+        self.lost_device().is_some()
+    }
 }
 
 /// The compute backends `wheatd train --backend` accepts.
@@ -102,18 +125,59 @@ pub enum TrainError {
 pub enum BackendKind {
     /// [`CpuBackend`], the reference implementation.
     Cpu,
-    /// [`VulkanBackend`]: the whole step on a Vulkan device (falls back to the CPU with a
-    /// warning when no device exists).
+    /// [`VulkanBackend`]: the whole step on a Vulkan device, any kind, lavapipe included
+    /// (falls back to the CPU with a warning when no device exists).
     Vulkan,
+    /// A GPU if the machine has one, else the CPU: see [`resolve_backend`].
+    Auto,
 }
 
 impl BackendKind {
-    pub const ALL: [BackendKind; 2] = [BackendKind::Cpu, BackendKind::Vulkan];
+    pub const ALL: [BackendKind; 3] = [BackendKind::Cpu, BackendKind::Vulkan, BackendKind::Auto];
 
     pub fn name(self) -> &'static str {
         match self {
             BackendKind::Cpu => "cpu",
             BackendKind::Vulkan => "vulkan",
+            BackendKind::Auto => "auto",
+        }
+    }
+}
+
+/// The backend `kind` trains on here, with the device selector to open: `cpu` and `vulkan` as
+/// they are; `auto` becomes `vulkan` on the GPU [`select_gpu`] picks (discrete > integrated >
+/// virtual; the selector then names it by index), or `cpu` when the machine has none — no
+/// Vulkan loader, no device, or only CPU devices such as lavapipe (logged). With `auto` an
+/// explicit `device` must name a GPU.
+///
+/// [`select_gpu`]: crate::vulkan::select_gpu
+pub fn resolve_backend(
+    kind: BackendKind,
+    device: &crate::vulkan::DeviceSelector,
+) -> Result<(BackendKind, crate::vulkan::DeviceSelector), TrainError> {
+    use crate::vulkan::DeviceSelector;
+    if kind != BackendKind::Auto {
+        return Ok((kind, device.clone()));
+    }
+    let list = match crate::vulkan::devices() {
+        Ok(list) => list,
+        Err(e) if *device == DeviceSelector::Auto => {
+            tracing::info!("backend auto: {e}; training on the CPU");
+            return Ok((BackendKind::Cpu, DeviceSelector::Auto));
+        }
+        Err(e) => return Err(e.into()),
+    };
+    match crate::vulkan::select_gpu(&list, device)? {
+        Some(i) => {
+            let d = list.iter().find(|d| d.index == i).map(|d| d.to_string()).unwrap_or_default();
+            tracing::info!("backend auto: training on the Vulkan device {d}");
+            Ok((BackendKind::Vulkan, DeviceSelector::Index(i)))
+        }
+        None => {
+            let seen: Vec<String> = list.iter().map(|d| format!("{}: {}", d.name, d.kind)).collect();
+            let seen = if seen.is_empty() { "none".to_string() } else { seen.join(", ") };
+            tracing::info!("backend auto: no GPU among the Vulkan devices ({seen}); training on the CPU");
+            Ok((BackendKind::Cpu, DeviceSelector::Auto))
         }
     }
 }
@@ -125,7 +189,7 @@ impl FromStr for BackendKind {
         Self::ALL
             .into_iter()
             .find(|k| k.name() == s.trim().to_ascii_lowercase())
-            .ok_or_else(|| TrainError::UnknownBackend { found: s.to_string(), expected: "cpu, vulkan" })
+            .ok_or_else(|| TrainError::UnknownBackend { found: s.to_string(), expected: "cpu, vulkan, auto" })
     }
 }
 
@@ -613,9 +677,18 @@ impl ResolutionReport {
 /// Contents of `metrics.json`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TrainMetrics {
+    /// The backend that trained the model (`auto` resolved; `cpu` after a fallback).
     pub backend: String,
     /// The Vulkan device trained on (`null` for the CPU backend).
     pub device: Option<String>,
+    /// Its driver ([`DeviceInfo::driver`](crate::vulkan::DeviceInfo::driver); `null` for the
+    /// CPU backend).
+    #[serde(default)]
+    pub driver: Option<String>,
+    /// Set when the run began on a Vulkan device that was lost: the model is a CPU run's from
+    /// the start ([`train_dataset_or_cpu`]); absent otherwise.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gpu_fallback: Option<GpuFallback>,
     pub seed: u64,
     pub steps: u64,
     /// Mean PSNR (dB) and SSIM over the held-out views (`null` when there are none).
@@ -647,6 +720,18 @@ pub struct TrainMetrics {
     pub image_cache: CacheReport,
 }
 
+/// A Vulkan device lost during training, after which the run was made again on the CPU
+/// (`gpu_fallback` of `metrics.json` and of the plot summary).
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct GpuFallback {
+    /// The device that was lost.
+    pub device: String,
+    /// The step it was lost at (0: before the first step).
+    pub step: u64,
+    /// The error, one line.
+    pub error: String,
+}
+
 /// Trains on the dataset at `dataset_dir` and writes `gaussians.ply`, `metrics.json` and
 /// `renders/<view>.png` (held-out views) into `out_dir`. `on_step` sees every step (e.g. a
 /// [`TrainProgress`]). The Vulkan backend runs on the device [`DeviceSelector::Auto`] picks;
@@ -664,10 +749,11 @@ pub fn train(
     train_on(dataset_dir, out_dir, config, backend, &auto, on_step)
 }
 
-/// [`train`] with the Vulkan device chosen by `device`. When the Vulkan backend is asked for
-/// but the machine has no Vulkan loader or no usable device (and `device` is `auto`), the run
-/// falls back to the CPU backend with a warning on stderr; a `device` that matches nothing is
-/// an error.
+/// [`train`] with the Vulkan device chosen by `device` (`auto` resolved by
+/// [`resolve_backend`]). When the Vulkan backend is asked for but the machine has no Vulkan
+/// loader or no usable device (and `device` is `auto`), the run falls back to the CPU backend
+/// with a warning; a `device` that matches nothing is an error, and so is a device lost
+/// mid-training ([`TrainError::DeviceLost`]; [`train_dataset_or_cpu`] goes on on the CPU).
 pub fn train_on(
     dataset_dir: &Path,
     out_dir: &Path,
@@ -694,6 +780,8 @@ pub fn train_dataset(
     use crate::vulkan::{DeviceSelector, VulkanError};
     let start = Instant::now();
     config.validate()?;
+    let (backend, device) = resolve_backend(backend, device)?;
+    let device = &device;
     let init = initial_gaussians(&ds, config)?;
     let source = init.source;
     let cpu = |ds: Dataset, g: Gaussians, on_step| {
@@ -702,14 +790,22 @@ pub fn train_dataset(
         train_and_write(trainer, source, out_dir, start, None, on_step)
     };
     match backend {
-        BackendKind::Cpu => cpu(ds, init.gaussians, on_step),
+        BackendKind::Cpu | BackendKind::Auto => cpu(ds, init.gaussians, on_step),
         BackendKind::Vulkan => match crate::vulkan::VulkanContext::new(device) {
             Ok(ctx) => {
-                let b = VulkanBackend::new(&ctx, init.gaussians, config.adam)
-                    .map_err(|err| TrainError::Backend { step: 0, err })?;
-                let name = b.device().name.clone();
-                let trainer = Trainer::new(ds, config.clone(), b)?;
-                train_and_write(trainer, source, out_dir, start, Some(&name), on_step)
+                let info = ctx.info().clone();
+                let run = || {
+                    let b = VulkanBackend::new(&ctx, init.gaussians, config.adam)
+                        .map_err(|err| TrainError::Backend { step: 0, err })?;
+                    let trainer = Trainer::new(ds, config.clone(), b)?;
+                    train_and_write(trainer, source, out_dir, start, Some(&info), on_step)
+                };
+                run().map_err(|e| match e.lost_device() {
+                    Some((step, detail)) => {
+                        TrainError::DeviceLost { device: info.name.clone(), step, detail }
+                    }
+                    None => e,
+                })
             }
             Err(
                 e @ (VulkanError::Loader(_) | VulkanError::NoDevice | VulkanError::NoSuitableDevice { .. }),
@@ -719,6 +815,34 @@ pub fn train_dataset(
             }
             Err(e) => Err(e.into()),
         },
+    }
+}
+
+/// [`train_dataset`], and when its Vulkan device is lost mid-training
+/// ([`TrainError::DeviceLost`]) the whole run again from the start on the CPU backend, logged
+/// as an error and recorded in `metrics.json` (`backend` `cpu`, [`TrainMetrics::gpu_fallback`]).
+/// The CPU backend is deterministic, so the model is the one a CPU run gives. Any other error
+/// stays an error. What `wheatd process` and the daemon train a plot with.
+pub fn train_dataset_or_cpu(
+    ds: Dataset,
+    out_dir: &Path,
+    config: &TrainConfig,
+    backend: BackendKind,
+    device: &crate::vulkan::DeviceSelector,
+    mut on_step: impl FnMut(&StepInfo),
+) -> Result<TrainMetrics, TrainError> {
+    match train_dataset(ds.clone(), out_dir, config, backend, device, &mut on_step) {
+        Err(TrainError::DeviceLost { device, step, detail }) => {
+            tracing::error!(
+                "training step {step} on Vulkan device {device:?}: {detail}; training again from the start on the CPU backend"
+            );
+            let auto = crate::vulkan::DeviceSelector::Auto;
+            let mut m = train_dataset(ds, out_dir, config, BackendKind::Cpu, &auto, &mut on_step)?;
+            m.gpu_fallback = Some(GpuFallback { device, step, error: detail });
+            write_json(out_dir.join("metrics.json"), &m)?;
+            Ok(m)
+        }
+        r => r,
     }
 }
 
@@ -754,14 +878,14 @@ fn head_masks(
     Ok(out)
 }
 
-/// Runs `trainer` to the end and writes the result folder (see [`train`]); `device` names
-/// the Vulkan device for `metrics.json`.
+/// Runs `trainer` to the end and writes the result folder (see [`train`]); `device` is the
+/// Vulkan device for `metrics.json` (name and driver).
 pub fn train_and_write<B: Backend>(
     mut trainer: Trainer<B>,
     source: InitSource,
     out_dir: &Path,
     start: Instant,
-    device: Option<&str>,
+    device: Option<&crate::vulkan::DeviceInfo>,
     on_step: impl FnMut(&StepInfo),
 ) -> Result<TrainMetrics, TrainError> {
     let initial = trainer.backend().len();
@@ -794,7 +918,9 @@ pub fn train_and_write<B: Backend>(
     let cache = trainer.image_cache();
     let metrics = TrainMetrics {
         backend: trainer.backend().name().to_string(),
-        device: device.map(str::to_string),
+        device: device.map(|d| d.name.clone()),
+        driver: device.map(|d| d.driver.clone()),
+        gpu_fallback: None,
         seed: c.seed,
         steps: trainer.steps_done(),
         psnr: mean(|q| q.psnr),

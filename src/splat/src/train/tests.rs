@@ -361,12 +361,44 @@ fn backend_refuses_out_of_order_use() {
 }
 
 #[test]
-fn backend_kind_parses_cpu_and_vulkan_only() {
+fn backend_kind_parses_cpu_vulkan_and_auto_only() {
     assert_eq!("cpu".parse::<BackendKind>().unwrap(), BackendKind::Cpu);
     assert_eq!(" CPU ".parse::<BackendKind>().unwrap(), BackendKind::Cpu);
     assert_eq!("Vulkan".parse::<BackendKind>().unwrap(), BackendKind::Vulkan);
+    assert_eq!("auto".parse::<BackendKind>().unwrap(), BackendKind::Auto);
     let e = "cuda".parse::<BackendKind>().unwrap_err().to_string();
-    assert_eq!(e, "unknown backend \"cuda\": expected one of: cpu, vulkan");
+    assert_eq!(e, "unknown backend \"cuda\": expected one of: cpu, vulkan, auto");
+}
+
+#[test]
+fn metrics_from_before_the_driver_and_the_fallback_still_read() {
+    // A train/metrics.json of an earlier build: no `driver`, no `gpu_fallback`.
+    let m = TrainMetrics {
+        backend: "vulkan".into(),
+        device: Some("llvmpipe".into()),
+        driver: Some("llvmpipe Mesa".into()),
+        gpu_fallback: None,
+        ..serde_json::from_value(sample_metrics_json()).unwrap()
+    };
+    let mut v = serde_json::to_value(&m).unwrap();
+    assert!(v.get("gpu_fallback").is_none(), "absent unless a device was lost: {v}");
+    v.as_object_mut().unwrap().remove("driver");
+    let old: TrainMetrics = serde_json::from_value(v).unwrap();
+    assert_eq!((old.driver, old.gpu_fallback), (None, None));
+    let lost = TrainMetrics {
+        gpu_fallback: Some(GpuFallback { device: "NVIDIA".into(), step: 12, error: "lost".into() }),
+        ..m
+    };
+    let back: TrainMetrics = serde_json::from_slice(&serde_json::to_vec(&lost).unwrap()).unwrap();
+    assert_eq!((back.gpu_fallback, back.driver), (lost.gpu_fallback, lost.driver));
+}
+
+/// A whole `metrics.json` document as the CPU backend writes it.
+fn sample_metrics_json() -> serde_json::Value {
+    let (_d, ds) = scene(true, true);
+    let out = tempfile::tempdir().unwrap();
+    let m = train(&ds.root, out.path(), &TrainConfig::for_steps(2), BackendKind::Cpu, |_| {}).unwrap();
+    serde_json::to_value(m).unwrap()
 }
 
 #[test]

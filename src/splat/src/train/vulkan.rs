@@ -23,6 +23,7 @@ impl From<VulkanError> for BackendError {
             VulkanError::Model(m) => BackendError::Model(m),
             VulkanError::Loss(l) => BackendError::Loss(l),
             VulkanError::NoForwardPass => BackendError::Order("backward before render"),
+            lost @ VulkanError::DeviceLost { .. } => BackendError::DeviceLost(lost.to_string()),
             other => BackendError::Device(other.to_string()),
         }
     }

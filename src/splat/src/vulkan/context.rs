@@ -36,6 +36,12 @@ pub enum DeviceKind {
 }
 
 impl DeviceKind {
+    /// Whether `--backend auto` counts the device as a GPU: discrete, integrated or virtual.
+    /// A CPU device (lavapipe, SwiftShader) or one of unknown kind is not.
+    pub fn is_gpu(self) -> bool {
+        matches!(self, Self::Discrete | Self::Integrated | Self::Virtual)
+    }
+
     fn from_vk(t: vk::PhysicalDeviceType) -> Self {
         match t {
             vk::PhysicalDeviceType::DISCRETE_GPU => Self::Discrete,
@@ -66,6 +72,10 @@ pub struct DeviceInfo {
     pub index: usize,
     pub name: String,
     pub kind: DeviceKind,
+    /// The driver, `<name> <info>` of `VkPhysicalDeviceDriverProperties` (lavapipe:
+    /// `llvmpipe Mesa 22.3.6 (LLVM 15.0.6)`; NVIDIA: `NVIDIA 535.183.01`); empty when the
+    /// device predates Vulkan 1.2 and does not report it.
+    pub driver: String,
     /// Vulkan API version `(major, minor, patch)` the device supports.
     pub api_version: (u32, u32, u32),
     /// Default subgroup size (lavapipe: 8 on AVX2).
@@ -83,10 +93,11 @@ impl fmt::Display for DeviceInfo {
         let (a, b, c) = self.api_version;
         write!(
             f,
-            "[{}] {} ({}, Vulkan {a}.{b}.{c}, subgroup {}, {} KiB shared, {} MiB max storage buffer)",
+            "[{}] {} ({}, {}Vulkan {a}.{b}.{c}, subgroup {}, {} KiB shared, {} MiB max storage buffer)",
             self.index,
             self.name,
             self.kind,
+            if self.driver.is_empty() { String::new() } else { format!("driver {}, ", self.driver) },
             self.subgroup_size,
             self.max_shared_memory / 1024,
             self.max_storage_buffer_range / (1024 * 1024)
@@ -168,12 +179,53 @@ pub fn select_device(list: &[DeviceInfo], sel: &DeviceSelector) -> Result<usize,
     }
 }
 
+/// The device `--backend auto` trains on, from `list` (pure function of the list, tested
+/// without a GPU): with `sel` [`DeviceSelector::Auto`] the usable GPU [`select_device`] prefers
+/// (discrete > integrated > virtual), `None` when there is none — a CPU device such as lavapipe
+/// counts as no GPU, so auto then trains on the CPU backend. An explicit `sel` must name a
+/// usable GPU: a CPU device is an error saying to ask for `--backend vulkan`.
+pub fn select_gpu(list: &[DeviceInfo], sel: &DeviceSelector) -> Result<Option<usize>, VulkanError> {
+    match sel {
+        DeviceSelector::Auto => Ok(list
+            .iter()
+            .filter(|d| d.unsuitable.is_none() && d.kind.is_gpu())
+            .min_by_key(|d| (d.kind, d.index))
+            .map(|d| d.index)),
+        _ => {
+            let i = select_device(list, sel)?;
+            let d = list.iter().find(|d| d.index == i).ok_or(VulkanError::NoDevice)?;
+            if d.kind.is_gpu() {
+                Ok(Some(i))
+            } else {
+                Err(VulkanError::NotAGpu { name: d.name.clone(), kind: d.kind.to_string() })
+            }
+        }
+    }
+}
+
+/// The environment variable that arms fault injection in every [`VulkanContext`] the process
+/// opens, for tests of what happens when a device is lost (`device_lost_after_submits:N`: the
+/// first N submissions run, every later one fails with [`VulkanError::DeviceLost`] as a lost
+/// device does). Never set in production: the daemon's unit and configs do not, an armed
+/// context logs a warning when it opens, and a malformed value is an error, not ignored.
+pub const FAULT_ENV: &str = "WHEAT3DGS_VK_FAULT";
+
+/// Parses a [`FAULT_ENV`] value: the number of submissions that succeed.
+pub fn parse_fault(spec: &str) -> Result<u64, VulkanError> {
+    let bad = || VulkanError::BadFault { found: spec.to_string() };
+    let n = spec.trim().strip_prefix("device_lost_after_submits:").ok_or_else(bad)?;
+    n.trim().parse::<u64>().map_err(|_| bad())
+}
+
 /// Smallest subgroup size the kernels accept (their shared-memory partial sums are sized for
 /// at most `256 / 8` subgroups per workgroup).
 pub const MIN_SUBGROUP_SIZE: u32 = 8;
 
 fn vk_err(call: &'static str) -> impl Fn(vk::Result) -> VulkanError {
-    move |result| VulkanError::Vk { call, result }
+    move |result| match result {
+        vk::Result::ERROR_DEVICE_LOST => VulkanError::DeviceLost { call },
+        result => VulkanError::Vk { call, result },
+    }
 }
 
 /// The loader and an instance (shared by [`devices`] and [`VulkanContext::new`]).
@@ -210,13 +262,30 @@ impl InstanceHandle {
     /// Properties, suitability and compute queue family of a physical device.
     fn describe(&self, index: usize, pd: vk::PhysicalDevice) -> (DeviceInfo, Option<u32>) {
         let inst = &self.instance;
+        // SAFETY: `pd` comes from this instance.
+        let api = unsafe { inst.get_physical_device_properties(pd) }.api_version;
         let mut sub = vk::PhysicalDeviceSubgroupProperties::default();
+        let mut drv = vk::PhysicalDeviceDriverProperties::default();
         let mut props2 = vk::PhysicalDeviceProperties2::default().push_next(&mut sub);
-        // SAFETY: `pd` comes from this instance; `props2` chains only structs of Vulkan 1.1,
-        // which the instance was created for (1.2 requested; older devices are reported as
-        // unsuitable below and their extra fields stay zero).
+        let has_driver = vk::api_version_major(api) > 1 || vk::api_version_minor(api) >= 2;
+        if has_driver {
+            props2 = props2.push_next(&mut drv);
+        }
+        // SAFETY: `pd` comes from this instance; `props2` chains the subgroup properties of
+        // Vulkan 1.1, which the instance was created for (1.2 requested; older devices are
+        // reported as unsuitable below and their extra fields stay zero), and the driver
+        // properties only on a device of Vulkan 1.2 or newer, where they are core.
         unsafe { inst.get_physical_device_properties2(pd, &mut props2) };
         let p = props2.properties;
+        let driver = if has_driver {
+            let text = |c: Result<&std::ffi::CStr, _>| {
+                c.map(|s: &std::ffi::CStr| s.to_string_lossy().trim().to_string()).unwrap_or_default()
+            };
+            let (name, info) = (text(drv.driver_name_as_c_str()), text(drv.driver_info_as_c_str()));
+            [name, info].into_iter().filter(|s| !s.is_empty()).collect::<Vec<_>>().join(" ")
+        } else {
+            String::new()
+        };
         let sub = (sub.subgroup_size, sub.supported_stages, sub.supported_operations);
         let name = p.device_name_as_c_str().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
         let v = p.api_version;
@@ -263,6 +332,7 @@ impl InstanceHandle {
             index,
             name,
             kind: DeviceKind::from_vk(p.device_type),
+            driver,
             api_version: (vk::api_version_major(v), vk::api_version_minor(v), vk::api_version_patch(v)),
             subgroup_size: sub.0,
             max_shared_memory: p.limits.max_compute_shared_memory_size,
@@ -301,6 +371,10 @@ pub(crate) struct Inner {
     timestamps: bool,
     /// Serialises [`VulkanContext::run`] (one command buffer per context).
     run_lock: Mutex<()>,
+    /// Submissions so far, and how many may run before the device is lost by fault injection
+    /// (`u64::MAX`: never; see [`FAULT_ENV`] and [`VulkanContext::inject_device_lost_after`]).
+    submits: std::sync::atomic::AtomicU64,
+    lose_after: std::sync::atomic::AtomicU64,
     /// Bytes of live buffers, and the most there ever were.
     live_bytes: std::sync::atomic::AtomicU64,
     peak_bytes: std::sync::atomic::AtomicU64,
@@ -355,7 +429,30 @@ impl VulkanContext {
             why: "no compute queue".into(),
         })?;
         let physical = pds[idx];
-        Self::open(inst, physical, family, info)
+        let fault = match std::env::var(FAULT_ENV) {
+            Ok(spec) if !spec.trim().is_empty() => Some(parse_fault(&spec)?),
+            _ => None,
+        };
+        let ctx = Self::open(inst, physical, family, info)?;
+        if let Some(n) = fault {
+            tracing::warn!("{FAULT_ENV} is set: the Vulkan device will be lost after {n} submissions (fault injection for tests)");
+            ctx.inject_device_lost_after(n);
+        }
+        Ok(ctx)
+    }
+
+    /// Fault injection for tests: the next `n` submissions ([`Self::run`]) run, every later
+    /// one fails with [`VulkanError::DeviceLost`] without reaching the device, as on a lost
+    /// device. Counts from the submissions made so far.
+    pub fn inject_device_lost_after(&self, n: u64) {
+        use std::sync::atomic::Ordering::Relaxed;
+        let done = self.inner.submits.load(Relaxed);
+        self.inner.lose_after.store(done.saturating_add(n), Relaxed);
+    }
+
+    /// Submissions made so far ([`Self::run`] calls that reached the submit).
+    pub fn submissions(&self) -> u64 {
+        self.inner.submits.load(std::sync::atomic::Ordering::Relaxed)
     }
 
     fn open(
@@ -430,6 +527,8 @@ impl VulkanContext {
             timestamp_period_ns: props.limits.timestamp_period,
             timestamps,
             run_lock: Mutex::new(()),
+            submits: Default::default(),
+            lose_after: std::sync::atomic::AtomicU64::new(u64::MAX),
             live_bytes: Default::default(),
             peak_bytes: Default::default(),
             instance: ManuallyDrop::new(inst),
@@ -544,6 +643,16 @@ impl VulkanContext {
         let mut rec = Recorder { ctx: self, marks: Vec::new() };
         f(&mut rec);
         let marks = rec.marks;
+        {
+            use std::sync::atomic::Ordering::Relaxed;
+            if inner.submits.fetch_add(1, Relaxed) >= inner.lose_after.load(Relaxed) {
+                // Injected (tests only): the command buffer stays unsubmitted; the next run
+                // resets it.
+                return Err(VulkanError::DeviceLost {
+                    call: "vkQueueSubmit (injected by WHEAT3DGS_VK_FAULT)",
+                });
+            }
+        }
         let start = Instant::now();
         // SAFETY: recording is complete; the submit info points at one command buffer that is
         // valid until the fence wait returns.
@@ -984,6 +1093,7 @@ mod tests {
             index,
             name: name.into(),
             kind,
+            driver: String::new(),
             api_version: (1, 3, 0),
             subgroup_size: 32,
             max_shared_memory: 48 * 1024,
@@ -1025,6 +1135,67 @@ mod tests {
         let only_bad = [dev(0, "old", DeviceKind::Discrete, Some("Vulkan 1.1 or newer required"))];
         let e = select_device(&only_bad, &DeviceSelector::Auto).unwrap_err().to_string();
         assert!(e.contains("no usable Vulkan device") && e.contains("Vulkan 1.1"), "{e}");
+    }
+
+    /// `--backend auto` over device lists: (devices, selector, expected index or the error's
+    /// words). A CPU device (lavapipe) is no GPU; an explicit device must be a GPU.
+    #[test]
+    fn auto_backend_takes_a_gpu_and_counts_cpu_devices_as_none() {
+        let lavapipe = dev(0, "llvmpipe (LLVM 15.0.6, 256 bits)", DeviceKind::Cpu, None);
+        let intel = dev(1, "Intel Iris Xe", DeviceKind::Integrated, None);
+        let broken = dev(2, "NVIDIA RTX A2000", DeviceKind::Discrete, Some("VK_KHR_push_descriptor missing"));
+        let amd = dev(3, "AMD Radeon", DeviceKind::Discrete, None);
+        let virt = dev(4, "virtio-gpu venus", DeviceKind::Virtual, None);
+        let other = dev(5, "unknown", DeviceKind::Other, None);
+        let auto = DeviceSelector::Auto;
+        let name = |n: &str| DeviceSelector::Name(n.into());
+        type Want = Result<Option<usize>, &'static str>;
+        let cases: Vec<(Vec<DeviceInfo>, DeviceSelector, Want)> = vec![
+            (vec![], auto.clone(), Ok(None)),
+            (vec![lavapipe.clone()], auto.clone(), Ok(None)),
+            (vec![lavapipe.clone(), other.clone()], auto.clone(), Ok(None)),
+            (vec![lavapipe.clone(), broken.clone()], auto.clone(), Ok(None)),
+            (vec![lavapipe.clone(), intel.clone()], auto.clone(), Ok(Some(1))),
+            (vec![lavapipe.clone(), intel.clone(), broken.clone(), amd.clone()], auto.clone(), Ok(Some(3))),
+            (vec![lavapipe.clone(), virt.clone()], auto.clone(), Ok(Some(4))),
+            (vec![virt.clone(), intel.clone()], auto.clone(), Ok(Some(1))),
+            (vec![lavapipe.clone(), intel.clone(), amd.clone()], name("intel"), Ok(Some(1))),
+            (vec![lavapipe.clone(), intel.clone()], DeviceSelector::Index(1), Ok(Some(1))),
+            (vec![lavapipe.clone(), intel.clone()], name("llvmpipe"), Err("is a CPU (software), not a GPU")),
+            (vec![lavapipe.clone()], DeviceSelector::Index(0), Err("--backend vulkan trains on any device")),
+            (vec![lavapipe.clone(), broken.clone()], name("nvidia"), Err("push_descriptor")),
+            (vec![lavapipe.clone()], name("radeon"), Err("no Vulkan device matches --device \"radeon\"")),
+            (vec![], DeviceSelector::Index(0), Err("no Vulkan device found")),
+        ];
+        for (list, sel, want) in cases {
+            let got = select_gpu(&list, &sel);
+            let names: Vec<&str> = list.iter().map(|d| d.name.as_str()).collect();
+            match (got, want) {
+                (Ok(g), Ok(w)) => assert_eq!(g, w, "{names:?} {sel}"),
+                (Err(e), Err(w)) => assert!(e.to_string().contains(w), "{names:?} {sel}: {e}"),
+                (g, w) => panic!("{names:?} {sel}: got {g:?}, expected {w:?}"),
+            }
+        }
+    }
+
+    #[test]
+    fn fault_spec_parses_strictly() {
+        assert_eq!(parse_fault("device_lost_after_submits:0").unwrap(), 0);
+        assert_eq!(parse_fault(" device_lost_after_submits: 40 ").unwrap(), 40);
+        for bad in ["", "device_lost", "device_lost_after_submits:", "device_lost_after_submits:-1", "oom:3"]
+        {
+            let e = parse_fault(bad).unwrap_err().to_string();
+            assert!(e.starts_with("WHEAT3DGS_VK_FAULT: expected device_lost_after_submits:N"), "{bad}: {e}");
+        }
+    }
+
+    #[test]
+    fn device_lost_is_its_own_error_whatever_the_call() {
+        let e = vk_err("vkWaitForFences")(vk::Result::ERROR_DEVICE_LOST);
+        assert!(matches!(e, VulkanError::DeviceLost { call: "vkWaitForFences" }), "{e:?}");
+        assert_eq!(e.to_string(), "the Vulkan device was lost (vkWaitForFences: ERROR_DEVICE_LOST)");
+        let e = vk_err("vkQueueSubmit")(vk::Result::ERROR_OUT_OF_DEVICE_MEMORY);
+        assert!(matches!(e, VulkanError::Vk { .. }), "{e:?}");
     }
 
     #[test]

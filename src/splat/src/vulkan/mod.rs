@@ -44,8 +44,8 @@ pub mod kernels;
 pub mod renderer;
 
 pub use context::{
-    devices, select_device, DeviceInfo, DeviceKind, DeviceSelector, GpuBuffer, Kernel, Recorder, RunTimings,
-    VulkanContext,
+    devices, parse_fault, select_device, select_gpu, DeviceInfo, DeviceKind, DeviceSelector, GpuBuffer,
+    Kernel, Recorder, RunTimings, VulkanContext, FAULT_ENV,
 };
 pub use renderer::{StepStats, VulkanRenderer};
 
@@ -68,6 +68,14 @@ pub enum VulkanError {
     DeviceNotFound { selector: String, available: String },
     #[error("Vulkan device {name:?} cannot run the splat kernels: {why}")]
     Unsuitable { name: String, why: String },
+    /// `VK_ERROR_DEVICE_LOST` from any call: the device (or its driver) is gone; nothing on it
+    /// can be used again.
+    #[error("the Vulkan device was lost ({call}: ERROR_DEVICE_LOST)")]
+    DeviceLost { call: &'static str },
+    #[error("Vulkan device {name:?} is a {kind}, not a GPU: --backend auto trains on GPUs only (--backend vulkan trains on any device)")]
+    NotAGpu { name: String, kind: String },
+    #[error("WHEAT3DGS_VK_FAULT: expected device_lost_after_submits:N, found {found:?}")]
+    BadFault { found: String },
     #[error("{call} failed: {result}")]
     Vk { call: &'static str, result: ash::vk::Result },
     #[error("device memory: {0}")]
