@@ -134,6 +134,9 @@ async fn process_inner(
                             let stages: Vec<String> =
                                 done.stages.iter().map(|(s, t)| format!("{s} {t:.1} s")).collect();
                             tracing::info!(total_s = t.elapsed().as_secs_f64(), stages = %stages.join(", "), n_heads = done.summary.n_heads, "processed");
+                            if let Some(m) = done.summary.gpu_fallback_message() {
+                                ctx.event(crate::publish::payload::kinds::GPU_FALLBACK, Severity::Warning, m);
+                            }
                             done.summary
                         }
                         Err(e) => {

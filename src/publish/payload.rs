@@ -23,6 +23,10 @@ pub mod kinds {
     pub const COMMAND_REJECTED: &str = "command_rejected";
     /// A valid `cmd/scan` could not be handed to the daemon (its command queue is full).
     pub const COMMAND_DROPPED: &str = "command_dropped";
+    /// The Vulkan device was lost while training a plot, which was trained again on the CPU
+    /// (severity warning; the night's summary says so too, in `gpu_fallback` and `warnings`,
+    /// so the event is best effort).
+    pub const GPU_FALLBACK: &str = "gpu_fallback";
 
     /// Kinds that are part of a night's record (DESIGN.md §6, round 2): they go through the
     /// outbox like summaries, with a `msg_id`, and survive broker outages and restarts.
@@ -258,6 +262,33 @@ mod tests {
             warnings: vec!["camera 7 did not deliver frames".into()],
         })
         .unwrap()
+    }
+
+    /// `gpu_fallback` is absent from a summary whose plot trained where it was meant to (so
+    /// such payloads are what they were), round-trips when set, gives the daemon's event
+    /// message, and its event kind is best effort.
+    #[test]
+    fn gpu_fallback_is_absent_unless_a_device_was_lost_and_gives_the_event_message() {
+        let s = sample_summary();
+        let v: Value = serde_json::from_slice(&s.to_json()).unwrap();
+        assert!(v.get("gpu_fallback").is_none(), "{v}");
+        assert_eq!(s.gpu_fallback_message(), None);
+        let lost = PlotSummary {
+            gpu_fallback: Some(crate::splat::train::GpuFallback {
+                device: "NVIDIA RTX A2000".into(),
+                step: 812,
+                error: "the Vulkan device was lost (vkWaitForFences: ERROR_DEVICE_LOST)".into(),
+            }),
+            ..s
+        };
+        let back = PlotSummary::from_json(&lost.to_json()).unwrap();
+        assert_eq!(back, lost);
+        assert_eq!(
+            back.gpu_fallback_message().unwrap(),
+            "scan 20260612T0100Z of plot plot_07: Vulkan device \"NVIDIA RTX A2000\" lost at step 812; the plot \
+             was trained again on the CPU backend (the Vulkan device was lost (vkWaitForFences: ERROR_DEVICE_LOST))"
+        );
+        assert!(!kinds::is_recorded(kinds::GPU_FALLBACK));
     }
 
     #[test]
