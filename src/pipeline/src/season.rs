@@ -691,6 +691,7 @@ mod tests {
             quality: Quality { cameras_missing: missing, ..Quality::default() },
             warnings: vec![],
             result_version: None,
+            gpu_fallback: None,
         }
     }
 

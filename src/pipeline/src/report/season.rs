@@ -156,6 +156,7 @@ mod tests {
                 quality: Quality::default(),
                 warnings: vec![],
                 result_version: None,
+                gpu_fallback: None,
             }))
         };
         NightInput { scan_id: format!("s{k}"), started_at: at, trigger: "schedule".into(), result }
