@@ -59,6 +59,24 @@ fn each_bad_value_is_named_by_its_key_path() {
             "mqtt.homeassistant.discovery_prefix",
             "wildcards",
         ),
+        (
+            "keepalive_s = 30\n",
+            "keepalive_s = 30\n[processing]\nbackend = \"slurm\"\n",
+            "processing.slurm",
+            "required with processing.backend",
+        ),
+        (
+            "keepalive_s = 30\n",
+            "keepalive_s = 30\n[processing.slurm]\nshared_dir = \"/shared\"\ntime = \"2 hours\"\n",
+            "processing.slurm.time",
+            "not a Slurm time limit",
+        ),
+        (
+            "keepalive_s = 30\n",
+            "keepalive_s = 30\n[processing.slurm]\nshared_dir = \"relative/dir\"\n",
+            "processing.slurm.shared_dir",
+            "absolute path",
+        ),
     ];
     for (from, to, key, words) in cases {
         let text = demo();

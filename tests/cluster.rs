@@ -262,3 +262,113 @@ fn cluster_check_runs_a_test_job_and_names_the_failing_step() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("[processing.slurm]") && err.lines().count() == 1, "{err}");
 }
+
+/// `wheatd reprocess` of the days `from..=to` (UTC), its JSON report.
+fn reprocess(cluster: &SlurmCluster, config: &Path, args: &[&str]) -> (i32, serde_json::Value, String) {
+    let out = wheatd()
+        .env("SLURM_CONF", cluster.conf())
+        .args(["reprocess", "--json", "--config"])
+        .arg(config)
+        .args(args)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+    let v = serde_json::from_slice(&out.stdout).unwrap_or(serde_json::Value::Null);
+    (out.status.code().unwrap_or(-1), v, stderr)
+}
+
+#[test]
+fn a_season_is_reprocessed_as_a_slurm_job_array_into_new_versioned_results() {
+    let cluster = SlurmCluster::start();
+    let broker = Broker::start();
+    let rec = Recorder::start(broker.port);
+    // The nights themselves are processed here (the default backend); reprocessing goes to Slurm.
+    let dir = tempfile::tempdir().unwrap();
+    let shared = dir.path().join("shared");
+    let table = slurm_table(&shared, "").replace("backend = \"slurm\"", "backend = \"local\"");
+    let config = write_config(dir.path(), &broker.url(), &format!("{FAST_CAPTURE}\n{table}"));
+    let mut nights = Vec::new();
+    for _ in 0..2 {
+        let out = wheatd().args(["scan", "--config"]).arg(&config).output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let s = rec.wait("summary", &format!("plot/{PLOT}/summary"), |m| {
+            !nights.contains(&m.json()["msg_id"].as_str().unwrap().to_string())
+        });
+        nights.push(s.json()["msg_id"].as_str().unwrap().to_string());
+    }
+    let today = time::OffsetDateTime::now_utc().date().to_string();
+    let (code, run, err) =
+        reprocess(&cluster, &config, &["--from", &today, "--to", &today, "--backend", "slurm"]);
+    assert_eq!(code, 0, "{err}\n{run}");
+    assert_eq!(run["schema"], "wheat3dgs.reprocess-run/1");
+    assert_eq!(run["backend"], "slurm");
+    assert!(run["array_job"].as_str().is_some_and(|j| !j.is_empty()), "{run}");
+    let id = run["run"].as_str().unwrap().to_string();
+    let items = run["items"].as_array().unwrap();
+    assert_eq!(items.len(), 2, "{run}");
+    for it in items {
+        assert_eq!(it["status"], "published", "{it}");
+        let (scan, plot) = (it["scan_id"].as_str().unwrap(), it["plot_id"].as_str().unwrap());
+        let msg_id = it["msg_id"].as_str().unwrap();
+        assert_eq!(msg_id, format!("sim-rig:{scan}:{plot}:{id}"));
+        assert!(nights.contains(&format!("sim-rig:{scan}:{plot}")), "a night of ours: {it}");
+        // A new result folder per run; the night's own is left as it was.
+        let result = dir.path().join("store/reprocess").join(&id).join(scan).join(plot);
+        assert_eq!(PathBuf::from(it["result"].as_str().unwrap()), result);
+        let s: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(result.join("summary.json")).unwrap()).unwrap();
+        assert_eq!((s["result_version"].as_str(), s["msg_id"].as_str()), (Some(id.as_str()), Some(msg_id)));
+        let night: serde_json::Value = serde_json::from_slice(
+            &std::fs::read(dir.path().join("store/results").join(scan).join(plot).join("summary.json"))
+                .unwrap(),
+        )
+        .unwrap();
+        assert!(night.get("result_version").is_none());
+        // Published beside the nights', not retained.
+        let m = rec.wait("reprocessed summary", &format!("plot/{PLOT}/reprocessed"), |m| {
+            m.json()["msg_id"] == msg_id
+        });
+        assert!(!m.retained);
+        check_summary_of_run(&m.json());
+    }
+    assert!(dir.path().join("store/reprocess").join(&id).join("run.json").is_file());
+    // The retained summary is still the latest night's.
+    let latest = Recorder::start(broker.port);
+    let retained = latest.wait("retained summary", &format!("plot/{PLOT}/summary"), |m| m.retained).json();
+    assert_eq!(retained["msg_id"].as_str(), nights.last().map(String::as_str));
+
+    // The same days again, here: a second run with its own folder and ids.
+    let (code, again, err) = reprocess(
+        &cluster,
+        &config,
+        &["--from", &today, "--to", &today, "--backend", "local", "--plot", PLOT],
+    );
+    assert_eq!(code, 0, "{err}");
+    assert_ne!(again["run"], run["run"]);
+    assert_eq!(again["array_job"], serde_json::Value::Null);
+    assert!(again["items"].as_array().unwrap().iter().all(|i| i["status"] == "published"), "{again}");
+
+    // Bad input: one line, exit 2.
+    for (args, want) in [
+        (vec!["--from", "2026-06-02", "--to", "2026-06-01"], "is after --to"),
+        (vec!["--from", "June", "--to", "2026-06-01"], "--from: expected YYYY-MM-DD"),
+        (vec!["--from", &today, "--to", &today, "--backend", "pbs"], "--backend: expected local or slurm"),
+    ] {
+        let (code, _, err) = reprocess(&cluster, &config, &args);
+        assert_eq!(code, 2, "{args:?}: {err}");
+        assert!(err.contains(want) && err.trim().lines().count() == 1, "{args:?}: {err}");
+    }
+    let empty = tempfile::tempdir().unwrap();
+    let fresh = write_config(empty.path(), &broker.url(), "");
+    let (code, _, err) = reprocess(&cluster, &fresh, &["--from", &today, "--to", &today]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("no state database"), "{err}");
+}
+
+/// A reprocessed summary is a plot summary of the contract, with its run in `msg_id`.
+fn check_summary_of_run(v: &serde_json::Value) {
+    let run = v["result_version"].as_str().expect("result_version");
+    let mut night = v.clone();
+    night["msg_id"] = v["msg_id"].as_str().unwrap().strip_suffix(&format!(":{run}")).unwrap().into();
+    check_summary(&night);
+}

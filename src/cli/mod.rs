@@ -15,6 +15,7 @@ mod daemon;
 mod detect;
 mod eval;
 mod process;
+mod reprocess;
 mod season;
 mod segment;
 mod simulate;
@@ -84,6 +85,10 @@ enum Command {
     /// database): one value per night with its 95 % interval, heads per night, skipped,
     /// degraded and jumping nights; `--report DIR` draws the growth curves.
     Season(season::Args),
+    /// Process a season's scans again (captured --from..--to) into new result folders
+    /// `<storage.root>/reprocess/<run>/`, here or as one Slurm job array; the summaries name the
+    /// run and go out on plot/<id>/reprocessed with their own msg_ids.
+    Reprocess(reprocess::Args),
     /// The Slurm cluster of `[processing.slurm]` (`processing.backend = "slurm"`).
     Cluster {
         #[command(subcommand)]
@@ -143,6 +148,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Traits(a) => traits::run(a),
         Command::Eval { what } => eval::run(what),
         Command::Cluster { what } => cluster::run(what),
+        Command::Reprocess(a) => reprocess::run(a),
         Command::Train(a) => train::run(a, cli.quiet),
         Command::BenchSplat(a) => bench::run(a),
         Command::Detect(a) => detect::run(a),

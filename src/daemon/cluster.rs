@@ -85,7 +85,12 @@ pub fn pipeline_toml(cfg: &Config) -> String {
 }
 
 /// Writes everything a job needs beside its staged dataset, and the script; returns the script.
-fn write_stage_files(cfg: &Config, s: &SlurmConfig, job: &ProcessJob, dir: &Path) -> Result<PathBuf, String> {
+pub(super) fn write_stage_files(
+    cfg: &Config,
+    s: &SlurmConfig,
+    job: &ProcessJob,
+    dir: &Path,
+) -> Result<PathBuf, String> {
     use crate::store::atomic::{write_json, write_text};
     stage::stage(&job.dataset, dir, "dataset", &["rejected"]).map_err(|e| format!("staging: {e}"))?;
     let file = JobFile {
@@ -116,7 +121,7 @@ fn last_output_line(dir: &Path, job_id: &str) -> Option<String> {
 
 /// Takes a finished job's result home: verified, renamed over `job.result`, its summary read
 /// and checked to be this scan's and plot's.
-fn fetch_result(dir: &Path, job: &ProcessJob) -> Result<PlotSummary, String> {
+pub(super) fn fetch_result(dir: &Path, job: &ProcessJob) -> Result<PlotSummary, String> {
     stage::fetch(dir, "result", &job.result).map_err(|e| format!("result: {e}"))?;
     let s = PlotSummary::read(job.result.join("summary.json")).map_err(|e| format!("result: {e}"))?;
     if s.scan_id != job.scan_id || s.plot_id != job.plot_id {

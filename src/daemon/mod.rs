@@ -30,6 +30,7 @@ pub mod demo;
 pub mod gate;
 pub mod ops;
 pub mod process;
+pub mod reprocess;
 pub mod schedule;
 pub mod state;
 pub mod storage;

@@ -101,6 +101,10 @@ pub struct PublisherOptions {
     pub credentials: Option<Credentials>,
     /// Home Assistant discovery documents; `None` (the default): none are published.
     pub discovery: Option<std::sync::Arc<super::Discovery>>,
+    /// Speak for the rig (the default): the retained `status` (`online`, `stopped`, the last
+    /// will `offline`) and the `cmd/scan` subscription. Off for a one-shot publisher beside
+    /// the daemon (`wheatd reprocess`), which must not say the rig went offline.
+    pub announce: bool,
 }
 
 /// Broker login. `Debug` never shows the password, so options and errors can be logged.
@@ -139,6 +143,7 @@ impl PublisherOptions {
             max_command_bytes: cfg.max_command_bytes,
             credentials: None,
             discovery: None,
+            announce: true,
         };
         o.validate()?;
         Ok(o)
@@ -296,8 +301,15 @@ impl Publisher {
         let mut mo = MqttOptions::new(opts.client_id.clone(), opts.broker.host.clone(), opts.broker.port);
         mo.set_keep_alive(opts.keep_alive)
             .set_clean_session(true)
-            .set_max_packet_size(MAX_INCOMING_PACKET, MAX_OUTGOING_PACKET)
-            .set_last_will(LastWill::new(topics.status(), Status::Offline.as_str(), QoS::AtLeastOnce, true));
+            .set_max_packet_size(MAX_INCOMING_PACKET, MAX_OUTGOING_PACKET);
+        if opts.announce {
+            mo.set_last_will(LastWill::new(
+                topics.status(),
+                Status::Offline.as_str(),
+                QoS::AtLeastOnce,
+                true,
+            ));
+        }
         if let Some(c) = &opts.credentials {
             mo.set_credentials(c.username.clone(), c.password.clone());
         }
@@ -662,8 +674,9 @@ impl Worker {
             Request::Shutdown(reply) => {
                 let deadline = Instant::now() + self.opts.shutdown_timeout;
                 self.shutdown = Some(ShutdownState { reply, deadline });
-                if !self.connected {
-                    // Nothing to announce to: end now; the broker keeps the will `offline`.
+                if !self.connected || !self.opts.announce {
+                    // Nothing to announce to (or not ours to announce): end now; the broker
+                    // keeps the will `offline`, if there is one.
                     self.finish_shutdown(true);
                 } else if !self.publish(Tag::Stopped, &self.topics.status(), true, Status::Stopped.as_str()) {
                     self.finish_shutdown(false);
@@ -702,10 +715,14 @@ impl Worker {
         season: Option<&PlotSeason>,
         event: Option<EventPayload>,
     ) -> Result<()> {
-        let topic = self.topics.summary(&summary.plot_id)?;
+        // A reprocessed result goes beside the night's own, not retained: the retained summary
+        // stays the latest night's.
+        let (topic, retain) = match &summary.result_version {
+            None => (self.topics.summary(&summary.plot_id)?, true),
+            Some(_) => (self.topics.reprocessed(&summary.plot_id)?, false),
+        };
         let payload = summary.to_json();
-        let mut rows =
-            vec![Message { msg_id: &summary.msg_id, topic: &topic, payload: &payload, retain: true }];
+        let mut rows = vec![Message { msg_id: &summary.msg_id, topic: &topic, payload: &payload, retain }];
         let season = match season {
             Some(s) => Some((s.msg_id.as_str(), self.topics.season(&s.plot_id)?, s.to_json())),
             None => None,
@@ -852,14 +869,16 @@ impl Worker {
             l.connected = true;
             l.connects += 1;
         });
-        let status = self.topics.status();
-        self.publish(Tag::Other, &status, true, Status::Online.as_str());
-        let mut filters = vec![rumqttc::SubscribeFilter::new(self.topics.cmd_scan(), QoS::AtLeastOnce)];
-        if let Some(d) = &self.opts.discovery {
-            filters.push(rumqttc::SubscribeFilter::new(d.birth_topic().to_string(), QoS::AtLeastOnce));
-        }
-        if let Err(e) = self.client.try_subscribe_many(filters) {
-            self.note_error(format!("cannot subscribe to {}: {e}", self.topics.cmd_scan()));
+        if self.opts.announce {
+            let status = self.topics.status();
+            self.publish(Tag::Other, &status, true, Status::Online.as_str());
+            let mut filters = vec![rumqttc::SubscribeFilter::new(self.topics.cmd_scan(), QoS::AtLeastOnce)];
+            if let Some(d) = &self.opts.discovery {
+                filters.push(rumqttc::SubscribeFilter::new(d.birth_topic().to_string(), QoS::AtLeastOnce));
+            }
+            if let Err(e) = self.client.try_subscribe_many(filters) {
+                self.note_error(format!("cannot subscribe to {}: {e}", self.topics.cmd_scan()));
+            }
         }
         self.send_state();
         self.refresh_outbox_len();

@@ -135,6 +135,13 @@ impl Topics {
         Ok(self.join(&format!("plot/{plot_id}/summary")))
     }
 
+    /// `plot/<plot_id>/reprocessed`: summaries of `wheatd reprocess` runs (QoS 1 through the
+    /// outbox, not retained; `result_version` and `msg_id` name the run).
+    pub fn reprocessed(&self, plot_id: &str) -> Result<String> {
+        check_id("plot id", plot_id)?;
+        Ok(self.join(&format!("plot/{plot_id}/reprocessed")))
+    }
+
     /// `plot/<plot_id>/season`: the retained season of the plot
     /// ([`PlotSeason`](crate::pipeline::season::PlotSeason)).
     pub fn season(&self, plot_id: &str) -> Result<String> {

@@ -304,6 +304,19 @@ impl Slurm {
         }
     }
 
+    /// `squeue -h -j ID`: how many of job `ID`'s records (an array's pending tasks count as
+    /// one) Slurm still lists as pending or running; 0 once it has ended.
+    pub fn queue_of(&self, id: &str) -> Result<usize, SlurmError> {
+        let out = self.run("squeue", &["-h", "-j", id, "-o", "%i"])?;
+        if out.ok {
+            Ok(out.stdout.lines().filter(|l| !l.trim().is_empty()).count())
+        } else if out.stderr.to_ascii_lowercase().contains("invalid job id") {
+            Ok(0)
+        } else {
+            Err(Self::failed("squeue", &out))
+        }
+    }
+
     /// `squeue -h`: how many jobs the cluster lists (reachable at all).
     pub fn queue_len(&self) -> Result<usize, SlurmError> {
         let out = self.run("squeue", &["-h", "-o", "%i"])?;
