@@ -674,14 +674,58 @@ mod tests {
         assert_eq!(format!("{t:.3}"), a);
     }
 
+    /// Guards the schema change of version 3: a version 2 file (no `cluster_jobs`) opens, keeps
+    /// its rows, and records cluster jobs afterwards.
+    #[test]
+    fn version_2_state_gains_cluster_jobs() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("wheatd.sqlite");
+        let v2 = CREATE.replace(CLUSTER_JOBS, "");
+        assert!(!v2.contains("cluster_jobs"));
+        let c = rusqlite::Connection::open(&path).unwrap();
+        c.execute_batch(&format!("{v2} PRAGMA user_version = 2;")).unwrap();
+        c.execute(
+            "INSERT INTO runs (scan_id, occurrence, trigger, started_at, window_end) VALUES ('old', 'o', 'schedule', '2000-01-01T00:00:00.000Z', 'w')",
+            [],
+        )
+        .unwrap();
+        drop(c);
+        let db = StateDb::open(&path).unwrap();
+        assert_eq!(db.runs_before("zzz").unwrap(), 1, "the old run is kept");
+        let mut j = ClusterJob {
+            scan_id: "s".into(),
+            plot_id: "p".into(),
+            attempt: 1,
+            job_id: "17".into(),
+            stage: "/shared/r/s/p".into(),
+            state: "PENDING".into(),
+            detail: None,
+        };
+        db.save_cluster_job(&j).unwrap();
+        j.state = "CANCELLED".into();
+        j.detail = Some("CANCELLED".into());
+        db.save_cluster_job(&j).unwrap();
+        let second = ClusterJob {
+            attempt: 2,
+            job_id: "18".into(),
+            state: "RUNNING".into(),
+            detail: None,
+            ..j.clone()
+        };
+        db.save_cluster_job(&second).unwrap();
+        assert_eq!(db.cluster_jobs("s", "p").unwrap(), [j, second]);
+        assert!(cluster_state_is_final("CANCELLED") && cluster_state_is_final("FETCHED"));
+        assert!(!cluster_state_is_final("RUNNING") && !cluster_state_is_final("PENDING"));
+    }
+
     /// Guards the schema change of version 2: a state file written by version 1 (no
     /// `runs.plots`) opens, keeps its rows, and its unfinished runs mean every plot.
     #[test]
     fn version_1_state_is_migrated_and_manual_runs_keep_their_plots() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("wheatd.sqlite");
-        let v1 = CREATE.replace(",\n    plots       TEXT\n", "\n");
-        assert!(!v1.contains("plots"), "{v1}");
+        let v1 = CREATE.replace(CLUSTER_JOBS, "").replace(",\n    plots       TEXT\n", "\n");
+        assert!(!v1.contains("plots") && !v1.contains("cluster_jobs"), "{v1}");
         let c = rusqlite::Connection::open(&path).unwrap();
         c.execute_batch(&format!("{v1} PRAGMA user_version = 1;")).unwrap();
         c.execute(
