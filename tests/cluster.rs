@@ -121,7 +121,7 @@ fn tiny_plot_processed_on_slurm_and_its_summary_published() {
     // The job ran the same pipeline: the cluster's metrics name the 200 training steps.
     let metrics: serde_json::Value =
         serde_json::from_slice(&std::fs::read(local.join("metrics.json")).unwrap()).unwrap();
-    assert!(metrics.to_string().contains("200"), "{metrics}");
+    assert_eq!(metrics["train"]["steps"], 200, "{metrics}");
     let submitted = rec.events("cluster_job_submitted");
     assert_eq!(submitted.len(), 1, "{submitted:?}");
     assert!(submitted[0]["message"].as_str().unwrap().contains(&jobs[0].1));

@@ -113,8 +113,9 @@ pub(super) fn write_stage_files(
     Ok(script)
 }
 
-/// The last non-empty line of a job's output file (what a failure says), if any.
-fn last_output_line(dir: &Path, job_id: &str) -> Option<String> {
+/// The last non-empty line of a job's output file `dir/slurm-<job_id>.out` (what a failure
+/// says), if any; an array task's `job_id` is `<array>_<task>`.
+pub(super) fn last_output_line(dir: &Path, job_id: &str) -> Option<String> {
     let text = std::fs::read_to_string(dir.join(format!("slurm-{job_id}.out"))).ok()?;
     text.lines().rev().map(str::trim).find(|l| !l.is_empty()).map(crate::text::escape_controls)
 }

@@ -133,6 +133,15 @@ pub(crate) struct Ctx {
     pub timings: Mutex<Vec<(String, f64)>>,
 }
 
+/// Logs an event at the level of its severity (every event is also a log line).
+pub(crate) fn log_event(kind: &str, severity: Severity, message: &str) {
+    match severity {
+        Severity::Error => tracing::error!(kind, "{message}"),
+        Severity::Warning => tracing::warn!(kind, "{message}"),
+        Severity::Info => tracing::info!(kind, "{message}"),
+    }
+}
+
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|e| e.into_inner())
 }
@@ -166,11 +175,7 @@ impl Ctx {
     }
 
     fn logged_event(&self, kind: &str, severity: Severity, message: String) -> EventPayload {
-        match severity {
-            Severity::Error => tracing::error!(kind, "{message}"),
-            Severity::Warning => tracing::warn!(kind, "{message}"),
-            Severity::Info => tracing::info!(kind, "{message}"),
-        }
+        log_event(kind, severity, &message);
         EventPayload::new(kind, severity, message)
     }
 

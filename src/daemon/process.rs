@@ -52,11 +52,7 @@ impl JobHost {
 
     /// Logs an event and publishes it (best effort).
     pub fn event(&self, kind: &str, severity: Severity, message: String) {
-        match severity {
-            Severity::Error => tracing::error!(kind, "{message}"),
-            Severity::Warning => tracing::warn!(kind, "{message}"),
-            Severity::Info => tracing::info!(kind, "{message}"),
-        }
+        super::log_event(kind, severity, &message);
         if let Some(tx) = &self.events {
             let _ = tx.publish_event(crate::publish::EventPayload::new(kind, severity, message));
         }

@@ -182,15 +182,7 @@ fn run_on_slurm(
             } else {
                 let state =
                     states.iter().find(|(t, _)| *t as usize == k).map_or("UNKNOWN", |(_, s)| s.name());
-                let line = std::fs::read_to_string(run_dir_shared.join(format!("slurm-{id}_{k}.out")))
-                    .ok()
-                    .and_then(|t| {
-                        t.lines()
-                            .rev()
-                            .map(str::trim)
-                            .find(|l| !l.is_empty())
-                            .map(crate::text::escape_controls)
-                    });
+                let line = super::cluster::last_output_line(run_dir_shared, &format!("{id}_{k}"));
                 Err(format!(
                     "task {id}_{k} ended {state}{}",
                     line.map(|l| format!(": {l}")).unwrap_or_default()

@@ -38,12 +38,18 @@ fn header(cfg: &SlurmConfig, name: &str, output: &str) -> String {
     s
 }
 
+/// `wheatd` as the node runs it: quoted, behind the configured container prefix if any.
+fn wheatd_command(cfg: &SlurmConfig, wheatd: &Path) -> String {
+    let w = shell_quote(&wheatd.to_string_lossy());
+    match &cfg.container {
+        Some(c) => format!("{c} {w}"),
+        None => w,
+    }
+}
+
 /// The body run in a staged folder `$STAGE`.
 fn body(cfg: &SlurmConfig, wheatd: &Path) -> String {
-    let run = match &cfg.container {
-        Some(c) => format!("{c} {}", shell_quote(&wheatd.to_string_lossy())),
-        None => shell_quote(&wheatd.to_string_lossy()),
-    };
+    let run = wheatd_command(cfg, wheatd);
     format!(
         r#"cd "$STAGE"
 echo "wheat3dgs: job ${{SLURM_JOB_ID:-?}} on $(hostname) in $STAGE"
@@ -99,10 +105,7 @@ pub fn check_script(cfg: &SlurmConfig, wheatd: &Path, dir: &Path) -> String {
     small.gpus = 0;
     let d = dir.to_string_lossy();
     let mut s = header(&small, "wheat3dgs-check", &format!("{d}/slurm-%j.out"));
-    let run = match &cfg.container {
-        Some(c) => format!("{c} {}", shell_quote(&wheatd.to_string_lossy())),
-        None => shell_quote(&wheatd.to_string_lossy()),
-    };
+    let run = wheatd_command(cfg, wheatd);
     s += &format!(
         "cd {}
 ",

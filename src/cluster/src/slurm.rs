@@ -386,12 +386,11 @@ mod tests {
     fn a_missing_client_is_unreachable_and_a_hung_one_times_out() {
         let s = Slurm::new(vec!["/nonexistent/ssh".into()], Duration::from_secs(5));
         assert_eq!(s.info().unwrap_err().kind(), ErrorKind::Unreachable);
-        // `sh -c "sleep 5" sinfo ...` stands in for a login node that does not answer.
-        let s = Slurm::new(vec!["sh".into(), "-c".into(), "sleep 5".into()], Duration::from_millis(200));
-        let t = Instant::now();
+        // `sh -c "sleep 600" sinfo ...` stands in for a login node that does not answer. Were it
+        // not killed at the timeout, waiting for it would hang this test (no clock is asserted).
+        let s = Slurm::new(vec!["sh".into(), "-c".into(), "sleep 600".into()], Duration::from_millis(200));
         let e = s.info().unwrap_err();
         assert_eq!(e.kind(), ErrorKind::Unreachable, "{e}");
-        assert!(e.to_string().contains("did not answer"), "{e}");
-        assert!(t.elapsed() < Duration::from_secs(4), "the hung command was not killed");
+        assert!(e.to_string().contains("did not answer within"), "{e}");
     }
 }

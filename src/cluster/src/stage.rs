@@ -155,10 +155,16 @@ pub fn verify(dir: &Path, manifest: &Manifest, exact: bool) -> Result<(), StageE
         }
     }
     if exact {
-        for rel in list_files(dir, &[])? {
-            if !manifest.files.contains_key(&rel) {
-                return Err(StageError::Mismatch { path: dir.join(rel), msg: "not in the manifest".into() });
-            }
+        no_unlisted_files(dir, manifest)?;
+    }
+    Ok(())
+}
+
+/// Every file under `dir` is in `manifest` (names only; nothing is read).
+fn no_unlisted_files(dir: &Path, manifest: &Manifest) -> Result<(), StageError> {
+    for rel in list_files(dir, &[])? {
+        if !manifest.files.contains_key(&rel) {
+            return Err(StageError::Mismatch { path: dir.join(rel), msg: "not in the manifest".into() });
         }
     }
     Ok(())
@@ -196,10 +202,17 @@ pub fn copy_verified(src: &Path, manifest: &Manifest, dst: &Path) -> Result<(), 
     if partial.exists() {
         fs::remove_dir_all(&partial).map_err(|e| io(&partial, "cannot remove a stale partial copy", e))?;
     }
-    for rel in manifest.files.keys() {
-        copy_file_synced(&src.join(rel), &partial.join(rel))?;
+    let copied = manifest.files.keys().try_for_each(|rel| {
+        let from = src.join(rel);
+        if !from.is_file() {
+            return Err(StageError::Mismatch { path: from, msg: "missing".into() });
+        }
+        copy_file_synced(&from, &partial.join(rel))
+    });
+    if let Err(e) = copied.and_then(|()| verify(&partial, manifest, true)) {
+        let _ = fs::remove_dir_all(&partial);
+        return Err(e);
     }
-    verify(&partial, manifest, true)?;
     let old = parent.join(format!(".{name}.old"));
     if dst.exists() {
         if old.exists() {
@@ -236,15 +249,16 @@ pub fn stage(src: &Path, dir: &Path, name: &str, skip: &[&str]) -> Result<Manife
 }
 
 /// Fetches a folder a job wrote, `<dir>/<name>/` with its manifest `<dir>/<name>.sha256`,
-/// into `dst`: the source checked against its manifest (exactly: no file more or less), the
-/// copy checked again, then renamed into place.
+/// into `dst`: the source must hold exactly the manifest's files (names), the copy is checked
+/// against the manifest's hashes (so a corrupted source is caught without reading it twice),
+/// then renamed into place.
 pub fn fetch(dir: &Path, name: &str, dst: &Path) -> Result<Manifest, StageError> {
     let src = dir.join(name);
     let manifest = Manifest::read(&dir.join(format!("{name}.sha256")))?;
     if manifest.is_empty() {
         return Err(StageError::Mismatch { path: src, msg: "the manifest lists no file".into() });
     }
-    verify(&src, &manifest, true)?;
+    no_unlisted_files(&src, &manifest)?;
     copy_verified(&src, &manifest, dst)?;
     Ok(manifest)
 }
