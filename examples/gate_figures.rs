@@ -13,15 +13,17 @@
 //! noise). Faults are the mock camera's own (`wheat3dgs_hal::mock::image_faults`), one kind or
 //! none per burst, drawn uniformly by a seeded ChaCha8: blur and exposure strike both frames of
 //! the burst (they are camera states), wind displaces the first against the second. The focus
-//! reference is the median of the 12 cameras fired together (clean frames), what a first scan
-//! of a plot has.
+//! and level references are the medians of the 12 cameras fired together (clean frames), what
+//! a first scan of a plot has.
 
 use std::time::Instant;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use wheat3dgs::config::QualityConfig;
-use wheat3dgs::daemon::gate::{frame_metrics, judge, median, FocusReference, FrameMetrics, ReferenceKind};
+use wheat3dgs::daemon::gate::{
+    frame_metrics, judge, median, BrightnessReference, FocusReference, FrameMetrics, ReferenceKind,
+};
 use wheat3dgs::sim::{render, rig, Preset, Scene};
 use wheat3dgs_hal::mock::image_faults;
 use wheat3dgs_hal::FrameData;
@@ -45,24 +47,31 @@ fn parse_seeds(s: Option<&String>, default: &[u64]) -> Vec<u64> {
 
 fn calibrate(seeds: &[u64]) {
     println!(
-        "preset seed  min focus ratio (vs cameras)  max clipped %  max dark %  max motion px  max noise DN"
+        "preset seed  min focus ratio (vs cameras)  max |level| stops (vs cameras)  max clipped %  max dark %  max motion px  max noise DN"
     );
     for preset in [Preset::Tiny, Preset::Small] {
         for &seed in seeds {
             let all = frames(preset, seed);
             let metrics: Vec<(u32, FrameMetrics)> =
                 all.iter().map(|(p, _, a, b)| (*p, frame_metrics(a, Some(b)))).collect();
-            let mut min_ratio = f64::INFINITY;
+            let (mut min_ratio, mut max_stops) = (f64::INFINITY, 0.0f64);
             for pos in 1..=3 {
-                let f: Vec<f64> = metrics.iter().filter(|(p, _)| *p == pos).map(|(_, m)| m.focus).collect();
+                let at: Vec<&FrameMetrics> =
+                    metrics.iter().filter(|(p, _)| *p == pos).map(|(_, m)| m).collect();
+                let f: Vec<f64> = at.iter().map(|m| m.focus).collect();
                 let med = median(&f).unwrap_or(1.0);
                 for v in f {
                     min_ratio = min_ratio.min(v / med);
                 }
+                let b: Vec<f64> = at.iter().map(|m| m.brightness).collect();
+                let med = median(&b).unwrap_or(1.0);
+                for v in b {
+                    max_stops = max_stops.max((v / med).log2().abs());
+                }
             }
             let max = |g: fn(&FrameMetrics) -> f64| metrics.iter().map(|(_, m)| g(m)).fold(0.0, f64::max);
             println!(
-                "{:6} {seed:4}  {min_ratio:.3}  {:.3}  {:.3}  {:.3}  {:.2}",
+                "{:6} {seed:4}  {min_ratio:.3}  {max_stops:.3}  {:.3}  {:.3}  {:.3}  {:.2}",
                 preset.name(),
                 max(|m| m.clipped) * 100.0,
                 max(|m| m.dark) * 100.0,
@@ -126,10 +135,14 @@ fn evaluate(seeds: &[u64], trials: u32) {
                 let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x4741_5445);
                 for pos in 1..=3 {
                     let at: Vec<_> = all.iter().filter(|(p, ..)| *p == pos).collect();
-                    let focus: Vec<f64> =
-                        at.iter().map(|(_, _, a, _)| frame_metrics(a, None).focus).collect();
+                    let clean_metrics: Vec<FrameMetrics> =
+                        at.iter().map(|(_, _, a, _)| frame_metrics(a, None)).collect();
+                    let focus: Vec<f64> = clean_metrics.iter().map(|m| m.focus).collect();
                     let reference =
                         median(&focus).map(|f| FocusReference { kind: ReferenceKind::Cameras, focus: f });
+                    let levels: Vec<f64> = clean_metrics.iter().map(|m| m.brightness).collect();
+                    let level_reference = median(&levels)
+                        .map(|brightness| BrightnessReference { kind: ReferenceKind::Cameras, brightness });
                     for _ in 0..trials / 3 {
                         let (_, _, a, b) = at[rng.gen_range(0..at.len())];
                         // One kind per burst, or none. Blur and exposure are camera states: both
@@ -141,7 +154,7 @@ fn evaluate(seeds: &[u64], trials: u32) {
                             3 => (inject(a, kind, level, angle), b.clone()),
                             _ => (a.clone(), b.clone()),
                         };
-                        let reasons = judge(&frame_metrics(&ia, Some(&ib)), reference, &cfg);
+                        let reasons = judge(&frame_metrics(&ia, Some(&ib)), reference, level_reference, &cfg);
                         if kind == 4 {
                             clean += 1;
                             if !reasons.is_empty() {

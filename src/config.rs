@@ -340,7 +340,10 @@ pub struct CaptureConfig {
 /// x2.8 below it; `min_focus_ratio` 0.5 applies to a camera's own reference from earlier
 /// scans, which the simulator renders identically — ratio 1 — so that one is a judgement for
 /// the field, not a measurement); clipped pixels 0 % (limit 2 %); dark pixels at most 0.011 % (limit 20 %); burst
-/// motion 0.000 px (limit 0.5 px).
+/// motion 0.000 px (limit 0.5 px); the mean level of a camera at most 0.052 stops from the median of
+/// the cameras fired together (`max_exposure_stops_cameras` 1.5 and `max_exposure_stops` 1 are
+/// judgements for the field, where cameras over soil and over canopy, vignetting and the lamps'
+/// geometry part their levels far more than the simulator's homogeneous plot does).
 #[derive(Clone, Debug, PartialEq, serde::Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct QualityConfig {
@@ -366,6 +369,13 @@ pub struct QualityConfig {
     /// A frame fails for wind above this RMS motion, in pixels, between the two frames of its
     /// burst (default 0.5).
     pub max_motion_px: f64,
+    /// A frame fails as over- or underexposed when its mean level is more than this many stops
+    /// (`|log2|` of the ratio) from the camera's own reference: the median level of its passing
+    /// frames at the same plot and position in the last `reference_scans` scans (default 1).
+    pub max_exposure_stops: f64,
+    /// Without an own reference, more than this many stops from the median level of the
+    /// cameras fired together (default 1.5: they see different parts of the plot).
+    pub max_exposure_stops_cameras: f64,
     /// Time between the two frames of each camera's burst, milliseconds (default 50).
     pub burst_interval_ms: u64,
     /// Scans of a plot whose passing frames make a camera's own focus reference (default 5).
@@ -382,6 +392,8 @@ impl Default for QualityConfig {
             max_clipped_fraction: 0.02,
             max_dark_fraction: 0.2,
             max_motion_px: 0.5,
+            max_exposure_stops: 1.0,
+            max_exposure_stops_cameras: 1.5,
             burst_interval_ms: 50,
             reference_scans: 5,
         }
@@ -411,6 +423,14 @@ impl QualityConfig {
                 "max_motion_px",
                 format!("must be > 0 pixels, found {}", self.max_motion_px),
             ));
+        }
+        for (key, v) in [
+            ("max_exposure_stops", self.max_exposure_stops),
+            ("max_exposure_stops_cameras", self.max_exposure_stops_cameras),
+        ] {
+            if !(v.is_finite() && v > 0.0 && v <= 10.0) {
+                issues.push(ConfigIssue::new(key, format!("must be in (0, 10] stops, found {v}")));
+            }
         }
         if self.burst_interval_ms > 10_000 {
             issues.push(ConfigIssue::new(

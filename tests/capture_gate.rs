@@ -196,7 +196,7 @@ fn quality_config_is_validated_with_key_paths() {
 fn own_reference_takes_over_and_the_gate_can_be_turned_off() {
     use std::sync::Arc;
     use wheat3dgs::config::Config;
-    use wheat3dgs::daemon::capture::{own_focus_references, GateInput, Hardware};
+    use wheat3dgs::daemon::capture::{own_brightness_references, own_focus_references, GateInput, Hardware};
     use wheat3dgs::daemon::gate::ReferenceKind;
     use wheat3dgs::store::dataset::DatasetWriter;
 
@@ -209,20 +209,38 @@ fn own_reference_takes_over_and_the_gate_can_be_turned_off() {
     );
     let mut cfg = Config::parse(&text).unwrap();
     cfg.capture.quality.max_retries = 0;
+    // Four cameras are rejected in the second scan: the position still counts with 8 of 12.
+    cfg.capture.min_cameras = 8;
     cfg.rig.cameras[1].faults =
         Some(wheat3dgs_hal::MockCameraFaults { blur_rate: 1.0, ..Default::default() });
+    // Two stops under (gain 0.25): dim, but it blackens too few pixels for the dark fraction;
+    // only the level sees it.
+    cfg.rig.cameras[4].faults = Some(wheat3dgs_hal::MockCameraFaults {
+        underexpose_rate: 1.0,
+        underexpose_gain: 0.25,
+        ..Default::default()
+    });
     let cfg = Arc::new(cfg);
     let plot = cfg.plots[0].clone();
     let mut hw = Hardware::open(cfg.clone()).unwrap();
     let writer = DatasetWriter::create(dir.path().join("a")).unwrap();
     let mut events = Vec::new();
 
-    // First scan: no own reference; camera 2 is blurred against the cameras' median.
+    // First scan: no own reference; camera 2 is blurred and camera 5 dim against the cameras'
+    // median.
     let first = hw.capture_position(&plot, 1, &writer, &GateInput::default(), &mut events).unwrap();
     let gate = first.gate.as_ref().unwrap();
-    assert_eq!(gate.rejected, [2]);
+    assert_eq!(gate.rejected, [2, 5]);
     assert!(gate.decisions.iter().all(|d| d.reference.unwrap().kind == ReferenceKind::Cameras));
-    assert_eq!(first.frames.len(), 11);
+    assert!(gate.decisions.iter().all(|d| d.level_reference.unwrap().kind == ReferenceKind::Cameras));
+    let c5 = gate.decisions.iter().find(|d| d.camera == 5).unwrap();
+    assert_eq!(c5.reasons().len(), 1, "{c5:?}");
+    assert!(
+        c5.reasons()[0].starts_with("underexposed: mean level ")
+            && c5.reasons()[0].contains("below the median of the cameras fired with it"),
+        "{c5:?}"
+    );
+    assert_eq!(first.frames.len(), 10);
     assert!(!writer.root().join("images/p1_c02.png").exists());
     assert!(writer.root().join("rejected/p1_c02.png").is_file());
 
@@ -231,17 +249,34 @@ fn own_reference_takes_over_and_the_gate_can_be_turned_off() {
     let mut own = own_focus_references(std::slice::from_ref(&first), 5);
     assert!(!own.contains_key(&2), "a rejected frame makes no reference");
     *own.get_mut(&3).unwrap() *= 10.0;
-    let input = GateInput { own_focus: own, retry_deadline: None };
+    // Camera 4's level reference made 4x its level: two stops under its own reference.
+    let mut own_levels = own_brightness_references(std::slice::from_ref(&first), 5);
+    assert!(!own_levels.contains_key(&5), "a rejected frame makes no level reference");
+    *own_levels.get_mut(&4).unwrap() *= 4.0;
+    let input = GateInput { own_focus: own, own_brightness: own_levels, retry_deadline: None };
     let writer = DatasetWriter::create(dir.path().join("b")).unwrap();
     let second = hw.capture_position(&plot, 1, &writer, &input, &mut events).unwrap();
     let gate = second.gate.as_ref().unwrap();
-    assert_eq!(gate.rejected, [2, 3]);
+    assert_eq!(gate.rejected, [2, 3, 4, 5]);
     for d in &gate.decisions {
-        let kind = d.reference.unwrap().kind;
-        assert_eq!(kind, if d.camera == 2 { ReferenceKind::Cameras } else { ReferenceKind::Own }, "{d:?}");
+        let own_or_cameras =
+            if [2, 5].contains(&d.camera) { ReferenceKind::Cameras } else { ReferenceKind::Own };
+        assert_eq!(d.reference.unwrap().kind, own_or_cameras, "{d:?}");
+        assert_eq!(d.level_reference.unwrap().kind, own_or_cameras, "{d:?}");
     }
     let c3 = gate.decisions.iter().find(|d| d.camera == 3).unwrap();
     assert!(c3.reasons()[0].starts_with("blur: ") && c3.reasons()[0].contains("its own reference"), "{c3:?}");
+    let c4 = gate.decisions.iter().find(|d| d.camera == 4).unwrap();
+    assert_eq!(c4.reasons().len(), 1, "{c4:?}");
+    let reason = &c4.reasons()[0];
+    assert!(
+        reason.starts_with("underexposed: mean level ") && reason.contains("stops below its own reference"),
+        "{c4:?}"
+    );
+    // Its frames differ from the first scan's by sensor noise only: 2 stops to +-0.05.
+    let stops: f64 =
+        reason.split(" DN is ").nth(1).and_then(|r| r.split(' ').next()).unwrap().parse().unwrap();
+    assert!((stops - 2.0).abs() < 0.05, "{reason}");
 
     // Gate off: one frame per camera, the blurred one included, no decisions.
     let mut off = (*cfg).clone();

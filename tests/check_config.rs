@@ -47,6 +47,12 @@ fn each_bad_value_is_named_by_its_key_path() {
         ("level = \"info\"", "level = \"wheat3dgs=loud\"", "logging.level", "expected a tracing filter"),
         ("exposure_us = 2000.0", "exposure_us = -5.0", "capture.exposure_us", "positive"),
         (
+            "timeout_ms = 2000\nretries = 2\n",
+            "timeout_ms = 2000\nretries = 2\n\n[capture.quality]\nmax_exposure_stops = 0.0\n",
+            "capture.quality.max_exposure_stops",
+            "(0, 10] stops",
+        ),
+        (
             "mock = { speed_m_per_s = 0.5,",
             "mock = { fail_move_rate = 2.0, speed_m_per_s = 0.5,",
             "rig.motion.mock.fail_move_rate",

@@ -82,11 +82,30 @@ fn a_small_night_measures_plausible_traits_in_every_row() {
     );
     assert!(text.contains("steps = 300"), "the simulated config's [pipeline] changed: {text}");
     std::fs::write(&config, text).unwrap();
-    let out = wheatd().args(["scan", "--config"]).arg(&config).output().unwrap();
+    let out = wheatd().args(["scan", "--json", "--config"]).arg(&config).output().unwrap();
     assert!(out.status.success(), "wheatd scan failed: {}", String::from_utf8_lossy(&out.stderr));
     let late = Recorder::start(broker.port);
     let v = late.wait("retained summary", "plot/sim-small-1/summary", |m| m.retained).json();
     check_summary(&v);
+    // `--json`: stdout is the scan report and nothing else; its summary is the one published.
+    let report: wheat3dgs::daemon::ScanReportDoc = serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("scan --json: {e}: {}", String::from_utf8_lossy(&out.stdout)));
+    assert_eq!(report.schema, wheat3dgs::daemon::SCAN_REPORT_SCHEMA);
+    assert_eq!(report.failed, Vec::<String>::new());
+    assert_eq!(report.plots.len(), 1, "{report:?}");
+    assert_eq!(report.plots[0].plot, "sim-small-1");
+    assert_eq!(report.plots[0].status, wheat3dgs::daemon::state::ScanStatus::Published);
+    let published: wheat3dgs::publish::PlotSummary = serde_json::from_value(v.clone()).unwrap();
+    assert_eq!(
+        report.plots[0].summary.as_ref(),
+        Some(&published),
+        "the report's summary is the retained one"
+    );
+    assert_eq!(report.scan_id, published.scan_id);
+    let captures =
+        report.timings.iter().filter(|t| t.stage.starts_with("capture sim-small-1 position")).count();
+    assert_eq!(captures, 3, "one capture timing per rig position: {:?}", report.timings);
+    assert!(report.timings.iter().any(|t| t.stage == "train" && t.seconds > 0.0), "{:?}", report.timings);
     let n = v["n_heads"].as_u64().unwrap();
     eprintln!("small night: {n} heads measured, held-out PSNR {}", v["quality"]["psnr"]);
     assert!(n >= MIN_HEADS, "{n} heads measured, expected at least {MIN_HEADS}: {v}");

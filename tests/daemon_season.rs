@@ -84,36 +84,6 @@ impl Drop for Observer {
     }
 }
 
-fn count(db: &rusqlite::Connection, sql: &str) -> i64 {
-    db.query_row(sql, [], |r| r.get(0)).unwrap()
-}
-
-fn run_ids(db: &rusqlite::Connection) -> BTreeSet<String> {
-    let mut st = db.prepare("SELECT scan_id FROM runs").unwrap();
-    st.query_map([], |r| r.get(0)).unwrap().map(Result::unwrap).collect()
-}
-
-/// Publishes `cmd/scan` until the daemon records a new run (a command sent while it was not yet
-/// subscribed is lost: the broker does not keep non-retained messages for a clean session).
-fn request_scan(port: u16, db: &rusqlite::Connection) -> String {
-    let before = run_ids(db);
-    for _ in 0..20 {
-        let _ = Command::new("mosquitto_pub")
-            .args(["-h", "127.0.0.1", "-p", &port.to_string(), "-q", "1"])
-            .args(["-t", &format!("{PREFIX}/cmd/scan"), "-m", "{}"])
-            .stderr(Stdio::null())
-            .status();
-        let t = Instant::now();
-        while t.elapsed() < Duration::from_secs(5) {
-            if let Some(id) = run_ids(db).difference(&before).next() {
-                return id.clone();
-            }
-            std::thread::sleep(Duration::from_millis(50));
-        }
-    }
-    panic!("the daemon took no cmd/scan in 20 tries");
-}
-
 /// Every run finished and every plot scan published or failed.
 fn all_done(db: &rusqlite::Connection) -> bool {
     count(db, "SELECT count(*) FROM runs WHERE finished_at IS NULL") == 0

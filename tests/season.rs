@@ -18,8 +18,7 @@
 mod support;
 
 use std::path::Path;
-use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+use std::process::Command;
 
 use support::*;
 use time::OffsetDateTime;
@@ -129,35 +128,6 @@ fn the_season_of_exact_measurements_is_the_true_trajectory_and_a_fault_is_flagge
             "{preset}: {flagged} of {measured_rows} rows flagged"
         );
     }
-}
-
-fn run_ids(db: &rusqlite::Connection) -> Vec<String> {
-    let mut st = db.prepare("SELECT scan_id FROM runs ORDER BY started_at").unwrap();
-    st.query_map([], |r| r.get(0)).unwrap().map(Result::unwrap).collect()
-}
-
-fn count(db: &rusqlite::Connection, sql: &str) -> i64 {
-    db.query_row(sql, [], |r| r.get(0)).unwrap()
-}
-
-/// Publishes `cmd/scan` until the daemon records a new run; returns its scan id.
-fn request_scan(port: u16, db: &rusqlite::Connection) -> String {
-    let before = run_ids(db);
-    for _ in 0..20 {
-        let _ = Command::new("mosquitto_pub")
-            .args(["-h", "127.0.0.1", "-p", &port.to_string(), "-q", "1"])
-            .args(["-t", &format!("{PREFIX}/cmd/scan"), "-m", "{}"])
-            .stderr(Stdio::null())
-            .status();
-        let t = Instant::now();
-        while t.elapsed() < Duration::from_secs(5) {
-            if let Some(id) = run_ids(db).into_iter().find(|id| !before.contains(id)) {
-                return id;
-            }
-            std::thread::sleep(Duration::from_millis(50));
-        }
-    }
-    panic!("the daemon took no cmd/scan in 20 tries");
 }
 
 /// Every run finished and no plot scan with work left.

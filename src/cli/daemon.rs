@@ -26,6 +26,10 @@ pub struct ScanArgs {
     /// Broker URL overriding mqtt.url.
     #[arg(long)]
     pub mqtt: Option<String>,
+    /// Print the scan report (schema `wheat3dgs.scan-report/1`: every plot's status and
+    /// summary, the failed plots, the stage timings) as JSON and nothing else.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(clap::Args)]
@@ -41,6 +45,11 @@ pub struct DemoArgs {
     /// config's pipeline.steps).
     #[arg(long)]
     pub steps: Option<u32>,
+    /// Print what the demo measured (schema `wheat3dgs.demo-report/1`: the scan report, the
+    /// summary the broker delivered, each row against the ground truth) as JSON and nothing
+    /// else; the MQTT messages and tables are not printed.
+    #[arg(long)]
+    pub json: bool,
 }
 
 pub fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
@@ -52,7 +61,11 @@ pub fn scan(a: ScanArgs) -> anyhow::Result<ExitCode> {
         Ok(r) => r,
         Err(e) => return exit(Err(e)),
     };
-    report.lines().iter().for_each(|l| println!("{l}"));
+    if a.json {
+        super::print_json(&report.doc())?;
+    } else {
+        report.lines().iter().for_each(|l| println!("{l}"));
+    }
     let failed = report.failed_plots();
     if !failed.is_empty() {
         anyhow::bail!("scan {}: plots {failed:?} did not complete", report.scan_id);
@@ -62,8 +75,21 @@ pub fn scan(a: ScanArgs) -> anyhow::Result<ExitCode> {
 
 pub fn demo(a: DemoArgs) -> anyhow::Result<ExitCode> {
     use wheat3dgs::daemon::demo::{demo_blocking, DemoOptions};
-    let say = std::sync::Arc::new(|line: &str| println!("{line}"));
-    exit(demo_blocking(DemoOptions { mqtt_url: a.mqtt, out: a.out, steps: a.steps, say }))
+    let json = a.json;
+    let say = std::sync::Arc::new(move |line: &str| {
+        if !json {
+            println!("{line}")
+        }
+    });
+    match demo_blocking(DemoOptions { mqtt_url: a.mqtt, out: a.out, steps: a.steps, say }) {
+        Ok(report) => {
+            if json {
+                super::print_json(&report)?;
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Err(e) => exit(Err(e)),
+    }
 }
 
 /// Maps a daemon result to the exit codes (config and usage errors: 2).

@@ -20,7 +20,7 @@ use wheat3dgs_hal::{
     SystemClock, TestPattern, TriggerMode,
 };
 
-use super::gate::{self, FocusReference, FrameMetrics, ReferenceKind};
+use super::gate::{self, BrightnessReference, FocusReference, FrameMetrics, ReferenceKind};
 use crate::config::{CameraBackend, Config, MotionBackend, PlotConfig, QualityConfig};
 use crate::geometry::{view_name, View};
 use crate::publish::{EventPayload, Severity};
@@ -122,6 +122,9 @@ pub struct GateDecision {
     pub attempts: u32,
     /// The focus reference of the last shot.
     pub reference: Option<FocusReference>,
+    /// The level reference of the last shot (absent in records made before levels were judged).
+    #[serde(default)]
+    pub level_reference: Option<BrightnessReference>,
     /// Every shot, in order: its metrics and why it failed (empty: passed).
     pub shots: Vec<GateShot>,
 }
@@ -146,6 +149,9 @@ pub struct GateInput {
     /// Per camera number, its own focus reference at this plot and position
     /// ([`own_focus_references`] of earlier scans).
     pub own_focus: BTreeMap<u32, f64>,
+    /// Per camera number, its own level reference at this plot and position, DN
+    /// ([`own_brightness_references`] of earlier scans).
+    pub own_brightness: BTreeMap<u32, f64>,
     /// No re-shoot starts at or after this reading of the hardware clock (the night window's end).
     pub retry_deadline: Option<Duration>,
 }
@@ -175,14 +181,30 @@ pub fn frames_rejected(records: &[PositionRecord]) -> Vec<crate::pipeline::summa
 /// Per camera, the median focus of its passing frames in `records` (the same plot and position
 /// in earlier scans, newest first), over at most `scans` of them.
 pub fn own_focus_references(records: &[PositionRecord], scans: usize) -> BTreeMap<u32, f64> {
+    own_references(records, scans, |m| m.focus)
+}
+
+/// Per camera, the median level (mean luma, DN) of its passing frames in `records`, as
+/// [`own_focus_references`]; frames recorded before levels were measured (level 0) do not count.
+pub fn own_brightness_references(records: &[PositionRecord], scans: usize) -> BTreeMap<u32, f64> {
+    own_references(records, scans, |m| m.brightness)
+}
+
+/// Per camera, the median of `metric` over the last shots of its passing frames in `records`
+/// where it is positive, over at most `scans` of them.
+fn own_references(
+    records: &[PositionRecord],
+    scans: usize,
+    metric: fn(&FrameMetrics) -> f64,
+) -> BTreeMap<u32, f64> {
     let mut values: BTreeMap<u32, Vec<f64>> = BTreeMap::new();
     for r in records {
         let Some(g) = &r.gate else { continue };
         for d in g.decisions.iter().filter(|d| d.passed) {
             let v = values.entry(d.camera).or_default();
             if v.len() < scans {
-                if let Some(shot) = d.shots.last() {
-                    v.push(shot.metrics.focus);
+                if let Some(x) = d.shots.last().map(|shot| metric(&shot.metrics)).filter(|&x| x > 0.0) {
+                    v.push(x);
                 }
             }
         }
@@ -441,6 +463,7 @@ impl Hardware {
         let mut first_round_ns: Vec<u64> = Vec::new();
         let mut decisions: BTreeMap<usize, GateDecision> = BTreeMap::new();
         let mut cameras_focus: Option<f64> = None;
+        let mut cameras_brightness: Option<f64> = None;
         let (mut gate_time, mut metrics_time) = (Duration::ZERO, Duration::ZERO);
         let mut round = armed;
         let mut attempt = 1u32;
@@ -478,6 +501,7 @@ impl Hardware {
                             clipped: 0.0,
                             dark: 0.0,
                             motion_px: None,
+                            brightness: 0.0,
                         })
                     })
                     .collect()
@@ -486,6 +510,8 @@ impl Hardware {
             if cameras_focus.is_none() {
                 let f: Vec<f64> = metrics.iter().map(|m| m.focus).collect();
                 cameras_focus = gate::median(&f);
+                let b: Vec<f64> = metrics.iter().map(|m| m.brightness).collect();
+                cameras_brightness = gate::median(&b);
             }
             let mut failing = Vec::new();
             for ((i, frame, grabs, rgb), m) in shots.into_iter().zip(metrics) {
@@ -494,17 +520,24 @@ impl Hardware {
                     Some(&focus) => Some(FocusReference { kind: ReferenceKind::Own, focus }),
                     None => cameras_focus.map(|focus| FocusReference { kind: ReferenceKind::Cameras, focus }),
                 };
-                let reasons = gate::judge(&m, reference, &q);
+                let level = match gate_input.own_brightness.get(&number) {
+                    Some(&brightness) => Some(BrightnessReference { kind: ReferenceKind::Own, brightness }),
+                    None => cameras_brightness
+                        .map(|brightness| BrightnessReference { kind: ReferenceKind::Cameras, brightness }),
+                };
+                let reasons = gate::judge(&m, reference, level, &q);
                 let d = decisions.entry(i).or_insert_with(|| GateDecision {
                     camera: number,
                     view: view_name(position, number),
                     passed: false,
                     attempts: 0,
                     reference,
+                    level_reference: level,
                     shots: Vec::new(),
                 });
                 d.attempts += 1;
                 d.reference = reference;
+                d.level_reference = level;
                 let passed = reasons.is_empty();
                 d.passed = passed;
                 d.shots.push(GateShot { metrics: m, reasons });
@@ -780,8 +813,16 @@ pub fn views_of(cfg: &Config, record: &PositionRecord) -> Vec<View> {
 mod tests {
     use super::*;
 
+    /// A shot whose level is twice its focus (levels of 0: a record from before levels).
     fn metrics(focus: f64) -> FrameMetrics {
-        FrameMetrics { focus, noise_dn: 1.0, clipped: 0.0, dark: 0.0, motion_px: Some(0.0) }
+        FrameMetrics {
+            focus,
+            noise_dn: 1.0,
+            clipped: 0.0,
+            dark: 0.0,
+            motion_px: Some(0.0),
+            brightness: 2.0 * focus,
+        }
     }
 
     fn decision(camera: u32, passed: bool, focus: &[f64]) -> GateDecision {
@@ -791,6 +832,7 @@ mod tests {
             passed,
             attempts: focus.len() as u32,
             reference: None,
+            level_reference: None,
             shots: focus
                 .iter()
                 .map(|&f| GateShot {
@@ -836,6 +878,19 @@ mod tests {
         assert_eq!(refs.get(&2), Some(&50.0));
         assert_eq!(refs.get(&3), None);
         assert!(own_focus_references(&[], 5).is_empty());
+        let levels = own_brightness_references(&scans, 3);
+        assert_eq!((levels.get(&1), levels.get(&2)), (Some(&40.0), Some(&100.0)));
+        // A newer scan recorded before levels were measured (level 0) gives camera 1 a focus
+        // but no level: its focus counts among the 3 newest, its level is skipped and the
+        // levels stay those of the 3 newest scans that have one (20, 60, 40 DN).
+        let mut old = record(1, vec![decision(1, true, &[7.0])]);
+        if let Some(g) = old.gate.as_mut() {
+            g.decisions[0].shots[0].metrics.brightness = 0.0;
+        }
+        let mut with_old = scans.clone();
+        with_old.insert(0, old);
+        assert_eq!(own_focus_references(&with_old, 3).get(&1), Some(&10.0), "7, 10, 30: its focus counts");
+        assert_eq!(own_brightness_references(&with_old, 3).get(&1), Some(&40.0), "its level does not");
     }
 
     #[test]

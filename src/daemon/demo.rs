@@ -84,58 +84,96 @@ fn start_embedded_broker() -> Result<String, DaemonError> {
     ))
 }
 
-/// Per-row means of ground-truth heads: (row, genotype, n, length, width, volume).
-fn truth_rows(heads: &[HeadRecord]) -> Vec<(u32, String, usize, f64, f64, f64)> {
-    let mut rows: Vec<u32> = heads.iter().map(|h| h.row).collect();
-    rows.sort_unstable();
-    rows.dedup();
-    rows.into_iter()
+/// Schema of [`DemoReport`].
+pub const DEMO_REPORT_SCHEMA: &str = "wheat3dgs.demo-report/1";
+
+/// What the demo measured, as `wheatd demo --json` prints it: the scan, the summary the
+/// subscriber received from the broker, and its rows against the simulator's ground truth.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct DemoReport {
+    /// [`DEMO_REPORT_SCHEMA`].
+    pub schema: String,
+    /// Training steps of the night.
+    pub steps: u32,
+    pub scan: super::ScanReportDoc,
+    /// The `plot/<id>/summary` payload as the broker delivered it.
+    pub summary: PlotSummary,
+    /// Heads in the simulated plot (`gt/heads.csv`).
+    pub true_heads: usize,
+    /// The summary's rows against the ground truth, in the summary's order.
+    pub rows: Vec<DemoRow>,
+    /// Wall-clock seconds of the whole demo.
+    pub seconds: f64,
+    /// The storage root (scans, results, state) when kept with `--out`; `null` when it was a
+    /// temporary folder, removed at the end.
+    pub storage: Option<PathBuf>,
+}
+
+/// One row (genotype): the published means against the means of its ground-truth heads.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct DemoRow {
+    pub row: u32,
+    pub genotype: String,
+    /// Heads measured in the row.
+    pub heads: usize,
+    /// Heads of the row in the simulated plot.
+    pub true_heads: usize,
+    pub length_cm: Option<f64>,
+    pub true_length_cm: Option<f64>,
+    pub width_cm: Option<f64>,
+    pub true_width_cm: Option<f64>,
+    pub volume_cm3: Option<f64>,
+    pub true_volume_cm3: Option<f64>,
+}
+
+/// The summary's rows against the means of the ground-truth heads of the same row.
+pub fn compare_rows(summary: &PlotSummary, truth: &[HeadRecord]) -> Vec<DemoRow> {
+    summary
+        .rows
+        .iter()
         .map(|r| {
-            let hs: Vec<&HeadRecord> = heads.iter().filter(|h| h.row == r).collect();
-            let mean = |f: &dyn Fn(&HeadRecord) -> Option<f64>| {
+            let hs: Vec<&HeadRecord> = truth.iter().filter(|h| h.row == r.row).collect();
+            let mean = |f: fn(&HeadRecord) -> Option<f64>| {
                 let v: Vec<f64> = hs.iter().filter_map(|h| f(h)).collect();
-                if v.is_empty() {
-                    f64::NAN
-                } else {
-                    v.iter().sum::<f64>() / v.len() as f64
-                }
+                (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
             };
-            (
-                r,
-                hs.first().map(|h| h.genotype.clone()).unwrap_or_default(),
-                hs.len(),
-                mean(&|h| h.length_cm),
-                mean(&|h| h.width_cm),
-                mean(&|h| h.volume_cm3),
-            )
+            DemoRow {
+                row: r.row,
+                genotype: r.genotype.clone(),
+                heads: r.n_heads,
+                true_heads: hs.len(),
+                length_cm: r.length_cm.mean,
+                true_length_cm: mean(|h| h.length_cm),
+                width_cm: r.width_cm.mean,
+                true_width_cm: mean(|h| h.width_cm),
+                volume_cm3: r.volume_cm3.mean,
+                true_volume_cm3: mean(|h| h.volume_cm3),
+            }
         })
         .collect()
 }
 
 /// The final table: estimated against true per-row means.
-pub fn traits_table(summary: &PlotSummary, truth: &[HeadRecord]) -> String {
+pub fn traits_table(rows: &[DemoRow]) -> String {
     let f = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.2}"));
     let mut out = String::new();
     out.push_str(&format!(
         "{:<4} {:<10} {:>9} {:>17} {:>17} {:>19}\n",
         "row", "genotype", "heads", "length cm est/gt", "width cm est/gt", "volume cm3 est/gt"
     ));
-    let truth = truth_rows(truth);
-    for r in &summary.rows {
-        let t = truth.iter().find(|t| t.0 == r.row);
-        let (n, l, w, v) = t.map_or((0, f64::NAN, f64::NAN, f64::NAN), |t| (t.2, t.3, t.4, t.5));
+    for r in rows {
         out.push_str(&format!(
-            "{:<4} {:<10} {:>4}/{:<4} {:>8}/{:<8.2} {:>8}/{:<8.2} {:>9}/{:<9.2}\n",
+            "{:<4} {:<10} {:>4}/{:<4} {:>8}/{:<8} {:>8}/{:<8} {:>9}/{:<9}\n",
             r.row,
             r.genotype,
-            r.n_heads,
-            n,
-            f(r.length_cm.mean),
-            l,
-            f(r.width_cm.mean),
-            w,
-            f(r.volume_cm3.mean),
-            v
+            r.heads,
+            r.true_heads,
+            f(r.length_cm),
+            f(r.true_length_cm),
+            f(r.width_cm),
+            f(r.true_width_cm),
+            f(r.volume_cm3),
+            f(r.true_volume_cm3)
         ));
     }
     out
@@ -172,8 +210,8 @@ async fn subscribe(
     Ok((client, rx))
 }
 
-/// Runs the demo; its output goes to `opts.say`.
-pub fn demo_blocking(opts: DemoOptions) -> Result<(), DaemonError> {
+/// Runs the demo; its output goes to `opts.say`, and what it measured is returned.
+pub fn demo_blocking(opts: DemoOptions) -> Result<DemoReport, DaemonError> {
     let t0 = Instant::now();
     let (root, temporary) = match &opts.out {
         Some(d) => (d.clone(), false),
@@ -257,20 +295,27 @@ pub fn demo_blocking(opts: DemoOptions) -> Result<(), DaemonError> {
         truth.len(),
         summary.quality.psnr.map_or("-".into(), |p| format!("{p:.2} dB"))
     ));
-    traits_table(&summary, &truth).lines().for_each(|l| say(l));
+    let rows = compare_rows(&summary, &truth);
+    traits_table(&rows).lines().for_each(|l| say(l));
     for (stage, s) in &report.timings {
         say(&format!("  {stage:<28} {s:>8.1} s"));
     }
-    say(&format!(
-        "demo finished in {:.1} s (results in {})",
-        t0.elapsed().as_secs_f64(),
-        root.join("results").display()
-    ));
+    let seconds = t0.elapsed().as_secs_f64();
+    say(&format!("demo finished in {seconds:.1} s (results in {})", root.join("results").display()));
     if temporary {
         let _ = std::fs::remove_dir_all(&root);
         say("(temporary folder removed; pass --out DIR to keep it)");
     }
-    Ok(())
+    Ok(DemoReport {
+        schema: DEMO_REPORT_SCHEMA.to_string(),
+        steps: cfg.pipeline.steps,
+        scan: report.doc(),
+        summary,
+        true_heads: truth.len(),
+        rows,
+        seconds,
+        storage: (!temporary).then_some(root),
+    })
 }
 
 /// A complete daemon config (TOML) for the simulated rig at `preset` looking at the plot of
@@ -358,7 +403,7 @@ mod tests {
     }
 
     #[test]
-    fn table_compares_rows_with_truth() {
+    fn rows_and_table_compare_each_row_with_its_own_truth() {
         let s = crate::publish::PlotSummary::from_json(
             br#"{"schema":"wheat3dgs.plot-summary/1","msg_id":"r:s:p","scan_id":"s","plot_id":"p",
                 "captured_at":"2026-06-12T01:00:00Z","n_views":36,"n_heads":2,
@@ -381,7 +426,16 @@ mod tests {
             n_points: 1,
             n_views: 0,
         };
-        let table = traits_table(&s, &[head(7.0), head(9.0)]);
+        let mut other_row = head(20.0);
+        other_row.row = 2;
+        let rows = compare_rows(&s, &[head(7.0), head(9.0), other_row]);
+        assert_eq!(rows.len(), 1, "one row per summary row: {rows:?}");
+        let r = &rows[0];
+        assert_eq!((r.heads, r.true_heads), (2, 2), "row 2's head is not row 1's: {r:?}");
+        assert_eq!((r.length_cm, r.true_length_cm), (Some(8.0), Some(8.0)));
+        assert_eq!((r.width_cm, r.true_width_cm), (Some(1.0), Some(1.2)));
+        assert_eq!((r.volume_cm3, r.true_volume_cm3), (None, Some(4.0)));
+        let table = traits_table(&rows);
         let line = table.lines().nth(1).unwrap();
         assert!(line.contains("8.00/8.00"), "{table}");
         assert!(line.contains("1.00/1.20"), "{table}");

@@ -8,7 +8,11 @@
 //!   when it has one (kept by the daemon from earlier scans), else the median of the cameras
 //!   fired together at this position (a first scan has nothing else);
 //! - **exposure**: the fraction of clipped pixels (a channel at 255) and of dark pixels (every
-//!   channel at or below [`DARK_LEVEL`]);
+//!   channel at or below [`DARK_LEVEL`]), and the **level**: the frame's mean luma (linear in
+//!   exposure time and gain until pixels clip), judged in stops (`log2` of the ratio) against a
+//!   reference found like the focus's — the camera's own running median at the same plot and
+//!   position, else the median of the cameras fired together. An exposure off by a stop or two
+//!   clips or blackens nothing on a night-lit canopy, so only the level sees it;
 //! - **motion** (wind): each camera takes a burst of two frames `capture.quality.burst_interval_ms`
 //!   apart; a static scene gives identical frames up to sensor noise, a moving canopy does not.
 //!   The motion is the RMS normal flow between them in pixels: `sqrt(2 (E[It²] - 2σ²) / (E[|∇I|²] - σ²))`,
@@ -19,7 +23,7 @@
 //!
 //! [`judge`] turns metrics and thresholds (`[capture.quality]`, [`QualityConfig`]) into the
 //! reasons a frame fails, each one line starting with its kind (`blur`, `overexposed`,
-//! `underexposed`, `wind`). The re-shooting and the records are in `capture.rs`.
+//! `underexposed`, `wind`; a level off its reference is `overexposed` or `underexposed` too). The re-shooting and the records are in `capture.rs`.
 
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
@@ -68,6 +72,9 @@ pub struct FrameMetrics {
     /// RMS motion between the frame and its burst partner, pixels; `None` without a partner
     /// (or a flat frame, where motion cannot be seen).
     pub motion_px: Option<f64>,
+    /// Mean luma (Rec. 601), DN; 0 in records made before the level was measured.
+    #[serde(default)]
+    pub brightness: f64,
 }
 
 /// Variance of the 4-neighbour Laplacian over the interior pixels; 0 for images under 3x3.
@@ -154,6 +161,11 @@ pub fn motion_px(a: &Luma, b: &Luma, sigma: f64) -> Option<f64> {
     Some((2.0 * (it2 - 2.0 * sigma * sigma).max(0.0) / g).sqrt())
 }
 
+/// Mean of the luma values, DN (0 for an empty image).
+pub fn luma_mean(l: &Luma) -> f64 {
+    l.data.iter().map(|&v| f64::from(v)).sum::<f64>() / l.data.len().max(1) as f64
+}
+
 /// Variance of the luma values, DN² (0 for an empty image).
 pub fn luma_variance(l: &Luma) -> f64 {
     let n = l.data.len().max(1) as f64;
@@ -177,7 +189,14 @@ pub fn frame_metrics(a: &RgbImage, b: Option<&RgbImage>) -> FrameMetrics {
     let noise = noise_sigma(&la);
     let (clipped, dark) = exposure_fractions(a);
     let motion = b.and_then(|b| motion_px(&la, &Luma::of(b), noise));
-    FrameMetrics { focus: focus_measure(&la), noise_dn: noise, clipped, dark, motion_px: motion }
+    FrameMetrics {
+        focus: focus_measure(&la),
+        noise_dn: noise,
+        clipped,
+        dark,
+        motion_px: motion,
+        brightness: luma_mean(&la),
+    }
 }
 
 /// What a frame's focus is compared with.
@@ -198,9 +217,27 @@ pub struct FocusReference {
     pub focus: f64,
 }
 
+/// The level reference of a frame: what its mean luma is compared with.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct BrightnessReference {
+    pub kind: ReferenceKind,
+    /// The reference's mean luma, DN.
+    pub brightness: f64,
+}
+
+/// A frame's mean luma below this (DN) is taken as this when its level is judged, so a black
+/// frame reads as many stops under its reference rather than minus infinity.
+const MIN_BRIGHTNESS_DN: f64 = 0.5;
+
 /// The reasons `m` fails the gate under `cfg` (empty: it passes), each one line starting with
-/// its kind: `blur`, `overexposed`, `underexposed` or `wind`.
-pub fn judge(m: &FrameMetrics, reference: Option<FocusReference>, cfg: &QualityConfig) -> Vec<String> {
+/// its kind: `blur`, `overexposed`, `underexposed` or `wind`. Focus is judged only against a
+/// focus reference and the level only against a level reference.
+pub fn judge(
+    m: &FrameMetrics,
+    reference: Option<FocusReference>,
+    level: Option<BrightnessReference>,
+    cfg: &QualityConfig,
+) -> Vec<String> {
     let mut reasons = Vec::new();
     if let Some(r) = reference.filter(|r| r.focus > 0.0) {
         let (min, key) = match r.kind {
@@ -232,6 +269,26 @@ pub fn judge(m: &FrameMetrics, reference: Option<FocusReference>, cfg: &QualityC
             m.dark * 100.0,
             cfg.max_dark_fraction
         ));
+    }
+    if let Some(r) = level.filter(|r| r.brightness > 0.0) {
+        let (max, key, whose) = match r.kind {
+            ReferenceKind::Own => (cfg.max_exposure_stops, "max_exposure_stops", "its own reference"),
+            ReferenceKind::Cameras => (
+                cfg.max_exposure_stops_cameras,
+                "max_exposure_stops_cameras",
+                "the median of the cameras fired with it",
+            ),
+        };
+        let stops = (m.brightness.max(MIN_BRIGHTNESS_DN) / r.brightness).log2();
+        if stops.abs() > max {
+            let (kind, side) = if stops > 0.0 { ("overexposed", "above") } else { ("underexposed", "below") };
+            reasons.push(format!(
+                "{kind}: mean level {:.1} DN is {:.2} stops {side} {whose} ({:.1} DN), more than capture.quality.{key} = {max}",
+                m.brightness,
+                stops.abs(),
+                r.brightness
+            ));
+        }
     }
     if let Some(px) = m.motion_px.filter(|&px| px > cfg.max_motion_px) {
         reasons.push(format!(
@@ -369,20 +426,88 @@ mod tests {
 
     #[test]
     fn judge_names_each_failure_with_its_kind() {
-        let ok = FrameMetrics { focus: 100.0, noise_dn: 1.0, clipped: 0.0, dark: 0.0, motion_px: Some(0.0) };
+        let ok = FrameMetrics {
+            focus: 100.0,
+            noise_dn: 1.0,
+            clipped: 0.0,
+            dark: 0.0,
+            motion_px: Some(0.0),
+            brightness: 80.0,
+        };
         let own = |f| Some(FocusReference { kind: ReferenceKind::Own, focus: f });
-        assert!(judge(&ok, own(100.0), &cfg()).is_empty());
-        assert!(judge(&ok, None, &cfg()).is_empty(), "no reference: focus is not judged");
+        assert!(judge(&ok, own(100.0), None, &cfg()).is_empty());
+        assert!(judge(&ok, None, None, &cfg()).is_empty(), "no reference: focus is not judged");
         let blurred = FrameMetrics { focus: 10.0, ..ok.clone() };
-        let r = judge(&blurred, own(100.0), &cfg());
+        let r = judge(&blurred, own(100.0), None, &cfg());
         assert_eq!(r.len(), 1);
         assert!(r[0].starts_with("blur: focus 10.000 is 0.10 of its own reference (100.000)"), "{}", r[0]);
-        let r = judge(&blurred, Some(FocusReference { kind: ReferenceKind::Cameras, focus: 100.0 }), &cfg());
+        let r = judge(
+            &blurred,
+            Some(FocusReference { kind: ReferenceKind::Cameras, focus: 100.0 }),
+            None,
+            &cfg(),
+        );
         assert!(r[0].contains("min_focus_ratio_cameras"), "{}", r[0]);
-        let bad = FrameMetrics { focus: 100.0, noise_dn: 1.0, clipped: 0.5, dark: 0.9, motion_px: Some(3.0) };
-        let reasons = judge(&bad, own(100.0), &cfg());
+        let bad = FrameMetrics {
+            focus: 100.0,
+            noise_dn: 1.0,
+            clipped: 0.5,
+            dark: 0.9,
+            motion_px: Some(3.0),
+            brightness: 80.0,
+        };
+        let reasons = judge(&bad, own(100.0), None, &cfg());
         let kinds: Vec<&str> = reasons.iter().map(|r| r.split(':').next().unwrap_or("")).collect();
         assert_eq!(kinds, ["overexposed", "underexposed", "wind"]);
+    }
+
+    /// Stops are log2 of the level ratio; the limit is inclusive, each reference kind has its
+    /// own key, and a black frame is many stops under, not a NaN or an infinity.
+    #[test]
+    fn level_is_judged_in_stops_against_its_reference() {
+        let at = |b: f64| FrameMetrics {
+            focus: 100.0,
+            noise_dn: 1.0,
+            clipped: 0.0,
+            dark: 0.0,
+            motion_px: None,
+            brightness: b,
+        };
+        let cfg = QualityConfig { max_exposure_stops: 1.0, max_exposure_stops_cameras: 1.5, ..cfg() };
+        let own = |b| Some(BrightnessReference { kind: ReferenceKind::Own, brightness: b });
+        let cams = |b| Some(BrightnessReference { kind: ReferenceKind::Cameras, brightness: b });
+        // Exactly one stop either way passes against the own reference; a little more does not.
+        for b in [50.0, 100.0, 200.0] {
+            assert!(judge(&at(b), None, own(100.0), &cfg).is_empty(), "{b}");
+        }
+        let r = judge(&at(40.0), None, own(100.0), &cfg);
+        assert_eq!(r.len(), 1, "{r:?}");
+        assert!(
+            r[0].starts_with("underexposed: mean level 40.0 DN is 1.32 stops below its own reference (100.0 DN), more than capture.quality.max_exposure_stops = 1"),
+            "{}",
+            r[0]
+        );
+        let r = judge(&at(250.0), None, own(100.0), &cfg);
+        assert!(r[0].starts_with("overexposed: mean level 250.0 DN is 1.32 stops above"), "{}", r[0]);
+        // The cameras' median allows 1.5 stops.
+        assert!(judge(&at(40.0), None, cams(100.0), &cfg).is_empty());
+        let r = judge(&at(30.0), None, cams(100.0), &cfg);
+        assert!(
+            r[0].contains("the median of the cameras fired with it")
+                && r[0].contains("max_exposure_stops_cameras"),
+            "{}",
+            r[0]
+        );
+        // Black frame: finite stops; no reference, or a reference of 0 (an old record): not judged.
+        let r = judge(&at(0.0), None, own(100.0), &cfg);
+        assert!(r[0].starts_with("underexposed: mean level 0.0 DN is 7.64 stops below"), "{}", r[0]);
+        assert!(judge(&at(5.0), None, None, &cfg).is_empty());
+        assert!(judge(&at(5.0), None, own(0.0), &cfg).is_empty());
+        // A level recorded before it was measured reads as 0 (serde default), not an error.
+        let old: FrameMetrics =
+            serde_json::from_str(r#"{"focus":1.0,"noise_dn":1.0,"clipped":0.0,"dark":0.0,"motion_px":null}"#)
+                .unwrap();
+        assert_eq!(old.brightness, 0.0);
     }
 
     #[test]
@@ -399,6 +524,9 @@ mod tests {
         let dim = RgbImage::from_fn(80, 60, |x, y| Rgb(sharp.get_pixel(x, y).0.map(|v| v / 5)));
         let md = frame_metrics(&dim, None);
         assert!((md.focus / m.focus - 1.0).abs() < 0.01, "{} vs {}", md.focus, m.focus);
+        // ... but the level does: the checkerboard's cells are 200 and 50 DN, half each.
+        assert!((m.brightness - 125.0).abs() < 1.0, "{}", m.brightness);
+        assert!((md.brightness - 25.0).abs() < 1.0, "{}", md.brightness);
         assert_eq!(focus_measure(&Luma::of(&RgbImage::from_pixel(9, 9, Rgb([70; 3])))), 0.0);
         assert_eq!(mb.motion_px, None);
         let mw = frame_metrics(&blurred, Some(&shifted(&blurred, 2)));

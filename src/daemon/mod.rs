@@ -111,6 +111,40 @@ pub struct ScanReport {
     pub timings: Vec<(String, f64)>,
 }
 
+/// Schema of [`ScanReportDoc`].
+pub const SCAN_REPORT_SCHEMA: &str = "wheat3dgs.scan-report/1";
+
+/// `wheatd scan --json` (and the `scan` of `wheatd demo --json`): a [`ScanReport`] as one
+/// document.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ScanReportDoc {
+    /// [`SCAN_REPORT_SCHEMA`].
+    pub schema: String,
+    pub scan_id: String,
+    /// Every plot of the scan, in the order scanned.
+    pub plots: Vec<PlotOutcome>,
+    /// The plots that were neither published nor processed ([`ScanReport::failed_plots`]).
+    pub failed: Vec<String>,
+    /// Each position's capture and each processing stage, in order.
+    pub timings: Vec<StageSeconds>,
+}
+
+/// One plot of a [`ScanReportDoc`]: where its scan ended and, if it was processed, its summary
+/// (the `plot/<id>/summary` payload).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct PlotOutcome {
+    pub plot: String,
+    pub status: ScanStatus,
+    pub summary: Option<PlotSummary>,
+}
+
+/// One timed stage of a scan.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct StageSeconds {
+    pub stage: String,
+    pub seconds: f64,
+}
+
 /// Shared parts of the running daemon.
 pub(crate) struct Ctx {
     pub cfg: Arc<Config>,
@@ -436,7 +470,9 @@ async fn scan_plot_inner(
             .iter()
             .filter_map(|m| serde_json::from_str(m).ok())
             .collect();
-        let own_focus = capture::own_focus_references(&earlier, cfg.capture.quality.reference_scans as usize);
+        let reference_scans = cfg.capture.quality.reference_scans as usize;
+        let own_focus = capture::own_focus_references(&earlier, reference_scans);
+        let own_brightness = capture::own_brightness_references(&earlier, reference_scans);
         let window_left = window_end.map(|end| {
             let ns = end.as_nanosecond() - ctx.clock.now().as_nanosecond();
             Duration::from_nanos(u64::try_from(ns.max(0)).unwrap_or(u64::MAX))
@@ -461,6 +497,7 @@ async fn scan_plot_inner(
             hw.set_sim_night(sim_night);
             let gate_input = capture::GateInput {
                 own_focus,
+                own_brightness,
                 retry_deadline: window_left.map(|left| hw.clock.now().saturating_add(left)),
             };
             let r = hw.capture_position(&plot_c, position, &writer_c, &gate_input, &mut events);
@@ -1041,6 +1078,29 @@ impl ScanReport {
                 None => format!("scan {} plot {plot}: {}", self.scan_id, status.as_str()),
             })
             .collect()
+    }
+
+    /// The report as one document ([`SCAN_REPORT_SCHEMA`]).
+    pub fn doc(&self) -> ScanReportDoc {
+        ScanReportDoc {
+            schema: SCAN_REPORT_SCHEMA.to_string(),
+            scan_id: self.scan_id.clone(),
+            plots: self
+                .plots
+                .iter()
+                .map(|(plot, status, summary)| PlotOutcome {
+                    plot: plot.clone(),
+                    status: *status,
+                    summary: summary.clone(),
+                })
+                .collect(),
+            failed: self.failed_plots(),
+            timings: self
+                .timings
+                .iter()
+                .map(|(stage, seconds)| StageSeconds { stage: stage.clone(), seconds: *seconds })
+                .collect(),
+        }
     }
 
     /// The plots that were neither published nor processed.

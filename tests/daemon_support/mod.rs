@@ -219,3 +219,36 @@ pub fn check_summary(v: &Value) {
     }
     assert_eq!(v["n_heads"].as_u64(), Some(heads), "n_heads is the sum of the rows'");
 }
+
+/// The one number `sql` selects.
+pub fn count(db: &rusqlite::Connection, sql: &str) -> i64 {
+    db.query_row(sql, [], |r| r.get(0)).unwrap()
+}
+
+/// The scan ids of the daemon's runs, oldest first.
+pub fn run_ids(db: &rusqlite::Connection) -> Vec<String> {
+    let mut st = db.prepare("SELECT scan_id FROM runs ORDER BY started_at").unwrap();
+    st.query_map([], |r| r.get(0)).unwrap().map(Result::unwrap).collect()
+}
+
+/// Publishes `cmd/scan` until the daemon records a new run; returns its scan id. A command sent
+/// while the daemon was not yet subscribed is lost (the broker keeps no non-retained messages
+/// for a clean session), hence the retries: at most 20, 5 s each.
+pub fn request_scan(port: u16, db: &rusqlite::Connection) -> String {
+    let before = run_ids(db);
+    for _ in 0..20 {
+        let _ = Command::new("mosquitto_pub")
+            .args(["-h", "127.0.0.1", "-p", &port.to_string(), "-q", "1"])
+            .args(["-t", &format!("{PREFIX}/cmd/scan"), "-m", "{}"])
+            .stderr(Stdio::null())
+            .status();
+        let t = Instant::now();
+        while t.elapsed() < Duration::from_secs(5) {
+            if let Some(id) = run_ids(db).into_iter().find(|id| !before.contains(id)) {
+                return id;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+    panic!("the daemon took no cmd/scan in 20 tries");
+}
