@@ -23,14 +23,25 @@ const MAX_DAMAGED: u64 = 5;
 /// machine the fake camera's UDP packets are sometimes lost on loopback and libaravis hands
 /// back a buffer it never filled (status `Cleared`, seen once in CI). Returns the frame and how
 /// many damaged frames came before it; any other error, or more than [`MAX_DAMAGED`], fails.
+///
+/// Also after a timeout: the first trigger right after `arm` is sometimes not acted on when the
+/// fake camera's threads are slow to start on a loaded machine (seen with the other tests' fake
+/// cameras on the same 2 cores). Tests that count frame ids exactly call [`shot_retrying`] with
+/// `Incomplete` only.
 fn shot(cam: &mut AravisCamera) -> (Frame, u64) {
+    shot_retrying(cam, &[ErrorKind::Incomplete, ErrorKind::Timeout])
+}
+
+/// Triggers and grabs one frame, re-triggering after the errors of `kinds` (at most
+/// [`MAX_DAMAGED`] times); returns the frame and how many re-triggers it took.
+fn shot_retrying(cam: &mut AravisCamera, kinds: &[ErrorKind]) -> (Frame, u64) {
     let mut damaged = 0;
     loop {
         cam.trigger().expect("trigger");
         match cam.grab(GRAB) {
             Ok(f) => return (f, damaged),
-            Err(e) if e.kind() == ErrorKind::Incomplete && damaged < MAX_DAMAGED => {
-                eprintln!("damaged frame, re-triggering: {e}");
+            Err(e) if kinds.contains(&e.kind()) && damaged < MAX_DAMAGED => {
+                eprintln!("damaged or lost frame, re-triggering: {e}");
                 damaged += 1;
             }
             Err(e) => panic!("frame: {e}"),
@@ -158,7 +169,7 @@ fn software_triggered_frames_have_the_configured_size_format_and_statistics() {
     cam.arm(TriggerMode::Software).expect("arm");
     let mut damaged = 0;
     for i in 0..5u64 {
-        let (f, d) = shot(&mut cam);
+        let (f, d) = shot_retrying(&mut cam, &[ErrorKind::Incomplete]);
         damaged += d;
         assert_eq!((f.image.width, f.image.height, f.image.format), (64, 48, PixelFormat::Rgb8));
         assert_eq!(f.image.data.len(), 64 * 48 * 3);
@@ -320,16 +331,30 @@ fn several_fake_cameras_trigger_together() {
         let mut frames = Vec::new();
         for (c, d) in cams.iter_mut().zip(&mut damaged) {
             let f = match c.grab(GRAB) {
-                Ok(f) => f,
-                // Re-shot alone: this round's spread then includes the re-trigger.
-                Err(e) if e.kind() == ErrorKind::Incomplete => {
-                    let (f, more) = shot(c);
-                    *d += 1 + more;
+                Ok(f) => {
+                    assert_eq!(f.sequence, round + *d, "frames numbered per camera, damaged ones included");
+                    f
+                }
+                // Re-shot alone: this round's spread then includes the re-trigger. A timeout is
+                // a frame whose every packet was lost on loopback (its id taken) or a trigger the
+                // camera did not act on (no id taken; seen in round 0, right after `arm`, with
+                // the other tests' fake cameras on the same 2 cores); the daemon's capture
+                // re-shoots both kinds. Which it was cannot be told from here, so the camera's
+                // numbering must only not go back.
+                Err(e) if matches!(e.kind(), ErrorKind::Incomplete | ErrorKind::Timeout) => {
+                    eprintln!("round {round}: {e}; re-shooting alone");
+                    let (f, _) = shot(c);
+                    assert!(
+                        f.sequence >= round + *d,
+                        "frame ids never go back: {} after {}",
+                        f.sequence,
+                        round + *d
+                    );
+                    *d = f.sequence - round;
                     f
                 }
                 Err(e) => panic!("frame: {e}"),
             };
-            assert_eq!(f.sequence, round + *d, "frames numbered per camera, damaged ones included");
             frames.push(f);
         }
         let ts: Vec<u64> = frames.iter().map(|f| f.device_timestamp_ns.expect("timestamp")).collect();
