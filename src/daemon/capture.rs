@@ -212,6 +212,14 @@ fn own_references(
     values.into_iter().filter_map(|(c, v)| gate::median(&v).map(|m| (c, m))).collect()
 }
 
+/// A camera's own reference when it has one, else the cameras' median, with its kind.
+fn own_or_cameras(own: Option<&f64>, cameras: Option<f64>) -> Option<(ReferenceKind, f64)> {
+    match own {
+        Some(&v) => Some((ReferenceKind::Own, v)),
+        None => cameras.map(|v| (ReferenceKind::Cameras, v)),
+    }
+}
+
 /// Why a position could not be captured.
 #[derive(Debug, thiserror::Error)]
 pub enum CaptureError {
@@ -516,15 +524,10 @@ impl Hardware {
             let mut failing = Vec::new();
             for ((i, frame, grabs, rgb), m) in shots.into_iter().zip(metrics) {
                 let number = self.cameras[i].number;
-                let reference = match gate_input.own_focus.get(&number) {
-                    Some(&focus) => Some(FocusReference { kind: ReferenceKind::Own, focus }),
-                    None => cameras_focus.map(|focus| FocusReference { kind: ReferenceKind::Cameras, focus }),
-                };
-                let level = match gate_input.own_brightness.get(&number) {
-                    Some(&brightness) => Some(BrightnessReference { kind: ReferenceKind::Own, brightness }),
-                    None => cameras_brightness
-                        .map(|brightness| BrightnessReference { kind: ReferenceKind::Cameras, brightness }),
-                };
+                let reference = own_or_cameras(gate_input.own_focus.get(&number), cameras_focus)
+                    .map(|(kind, focus)| FocusReference { kind, focus });
+                let level = own_or_cameras(gate_input.own_brightness.get(&number), cameras_brightness)
+                    .map(|(kind, brightness)| BrightnessReference { kind, brightness });
                 let reasons = gate::judge(&m, reference, level, &q);
                 let d = decisions.entry(i).or_insert_with(|| GateDecision {
                     camera: number,

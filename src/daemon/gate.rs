@@ -168,9 +168,8 @@ pub fn luma_mean(l: &Luma) -> f64 {
 
 /// Variance of the luma values, DN² (0 for an empty image).
 pub fn luma_variance(l: &Luma) -> f64 {
-    let n = l.data.len().max(1) as f64;
-    let mean = l.data.iter().map(|&v| f64::from(v)).sum::<f64>() / n;
-    l.data.iter().map(|&v| (f64::from(v) - mean).powi(2)).sum::<f64>() / n
+    let mean = luma_mean(l);
+    l.data.iter().map(|&v| (f64::from(v) - mean).powi(2)).sum::<f64>() / l.data.len().max(1) as f64
 }
 
 /// The focus measure: [`laplacian_variance`] over [`luma_variance`]; 0 for a flat frame.
@@ -207,6 +206,16 @@ pub enum ReferenceKind {
     Own,
     /// The median of the cameras fired together at this position (no own reference yet).
     Cameras,
+}
+
+impl ReferenceKind {
+    /// The reference as a reason names it.
+    fn whose(self) -> &'static str {
+        match self {
+            ReferenceKind::Own => "its own reference",
+            ReferenceKind::Cameras => "the median of the cameras fired with it",
+        }
+    }
 }
 
 /// The focus reference of a frame.
@@ -246,10 +255,7 @@ pub fn judge(
         };
         let ratio = m.focus / r.focus;
         if ratio < min {
-            let whose = match r.kind {
-                ReferenceKind::Own => "its own reference",
-                ReferenceKind::Cameras => "the median of the cameras fired with it",
-            };
+            let whose = r.kind.whose();
             reasons.push(format!(
                 "blur: focus {:.3} is {ratio:.2} of {whose} ({:.3}), below capture.quality.{key} = {min}",
                 m.focus, r.focus
@@ -271,14 +277,11 @@ pub fn judge(
         ));
     }
     if let Some(r) = level.filter(|r| r.brightness > 0.0) {
-        let (max, key, whose) = match r.kind {
-            ReferenceKind::Own => (cfg.max_exposure_stops, "max_exposure_stops", "its own reference"),
-            ReferenceKind::Cameras => (
-                cfg.max_exposure_stops_cameras,
-                "max_exposure_stops_cameras",
-                "the median of the cameras fired with it",
-            ),
+        let (max, key) = match r.kind {
+            ReferenceKind::Own => (cfg.max_exposure_stops, "max_exposure_stops"),
+            ReferenceKind::Cameras => (cfg.max_exposure_stops_cameras, "max_exposure_stops_cameras"),
         };
+        let whose = r.kind.whose();
         let stops = (m.brightness.max(MIN_BRIGHTNESS_DN) / r.brightness).log2();
         if stops.abs() > max {
             let (kind, side) = if stops > 0.0 { ("overexposed", "above") } else { ("underexposed", "below") };
